@@ -1,0 +1,217 @@
+"""The one table of methods: agent class, defaults, and the paper's per-domain hyperparameters.
+
+`resolve(method, dataset_id, overrides)` gives the full config of one run: shared defaults, then the
+method's defaults, then its values for the dataset's domain, then the caller's overrides. Every value is
+type-checked against its default, choices are checked, and the method checks its own constraints; any
+problem is a one-line error naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from typing import Any
+
+from hiqc.data import DOMAINS, domain_of, validate_dataset_id
+from hiqc.errors import fail
+
+# Settings of every run [P §shared table; spec §3]. None means "not set" (any value of the right kind).
+SHARED: dict[str, Any] = {
+    "method": "",
+    "env": "",
+    "dataset_dir": None,
+    "seed": 0,
+    # training length and bookkeeping
+    "steps": 1_000_000,
+    "log_every": 5_000,  # gradient steps per jitted call; metrics are fetched once per call
+    "eval_every": 100_000,
+    "eval_episodes": 50,  # per task
+    "eval_at_start": False,
+    "checkpoint_every": 50_000,
+    # optimization
+    "batch_size": 1024,
+    "lr": 3e-4,
+    "target_rate": 0.005,
+    "discount": 0.99,
+    "hidden_dims": [512, 512, 512],
+    "layer_norm": True,
+    # value goals (p_cur, p_traj, p_rand), geometric; actor goals (0, 1, 0), uniform
+    "value_p_cur": 0.2,
+    "value_p_traj": 0.5,
+    "value_p_rand": 0.3,
+    "value_geom_sample": True,
+    "actor_p_cur": 0.0,
+    "actor_p_traj": 1.0,
+    "actor_p_rand": 0.0,
+    "actor_geom_sample": False,
+}
+
+# Keys whose value must be one of a few strings.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "actor_loss": ("ddpgbc", "awr"),
+    "q_agg": ("mean", "min"),
+    "policy": ("flow", "gaussian"),
+    "high_requery": ("chunk", "subgoal"),
+    "goal_rep_input": ("state_goal", "goal"),
+    "window_reward": ("discounted_sum", "single"),
+    "low_value_goals": ("value_mixture", "subgoal"),
+    "awr_form": ("multiply", "divide"),
+    "low_critic_goal": ("latent", "raw"),
+    "hierarchy_reading": ("B", "A"),
+}
+
+# Keys that may be None in SHARED but take a value of this type when set.
+OPTIONAL_TYPES: dict[str, type] = {"dataset_dir": str}
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    agent: str  # "module:Class" under hiqc.agents, imported on use
+    defaults: dict[str, Any]
+    domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
+
+    def agent_class(self):
+        module, cls = self.agent.split(":")
+        return getattr(importlib.import_module(f"hiqc.agents.{module}"), cls)
+
+
+def per_domain(**columns: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Transpose {key: {domain: value}} into {domain: {key: value}}, so tables read like the paper's."""
+    table: dict[str, dict[str, Any]] = {d: {} for d in DOMAINS}
+    for key, values in columns.items():
+        for domain, value in values.items():
+            table[domain][key] = value
+    return table
+
+
+def by_domain(pointmaze, antmaze, humanoidmaze, cube, scene, puzzle) -> dict[str, Any]:
+    return dict(pointmaze=pointmaze, antmaze=antmaze, humanoidmaze=humanoidmaze, cube=cube, scene=scene, puzzle=puzzle)
+
+
+HIGH_LEVEL = {"subgoal_steps": 25, "rep_dim": 10, "high_alpha": 3.0, "awr_form": "multiply", "goal_rep_input": "state_goal"}
+
+METHODS: dict[str, Method] = {
+    "gcbc": Method("gcbc:GCBC", {}, {}),
+    "crl": Method(
+        "crl:CRL",
+        # CRL's positives must be future states: value goals (0, 1, 0), geometric (OPEN-30).
+        {"alpha": 0.1, "value_p_cur": 0.0, "value_p_traj": 1.0, "value_p_rand": 0.0, "latent_dim": 512},
+        per_domain(alpha=by_domain(0.03, 0.1, 0.1, 3.0, 3.0, 3.0)),
+    ),
+    "gciql": Method(
+        "gciql:GCIQL",
+        {"expectile": 0.9, "alpha": 0.3, "actor_loss": "ddpgbc"},
+        per_domain(alpha=by_domain(0.003, 0.3, 0.1, 1.0, 1.0, 1.0)),
+    ),
+    "hiql": Method(
+        "hiql:HIQL",
+        {**HIGH_LEVEL, "expectile": 0.7, "low_alpha": 3.0},
+        per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
+    ),
+}
+
+
+def method_names() -> list[str]:
+    return list(METHODS)
+
+
+def check_value(key: str, value: Any, default: Any) -> Any:
+    """`value` converted to the kind of `default`, or a one-line error naming the key."""
+    if key in CHOICES:
+        if value not in CHOICES[key]:
+            fail(f"config key {key!r}: {value!r} is not allowed; choose one of {list(CHOICES[key])}")
+        return value
+    if default is None:
+        expected = OPTIONAL_TYPES.get(key)
+        if value is None or expected is None or isinstance(value, expected):
+            return value
+        fail(f"config key {key!r}: expected {expected.__name__} or null, got {value!r}")
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            fail(f"config key {key!r}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail(f"config key {key!r}: expected an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail(f"config key {key!r}: expected a number, got {value!r}")
+        return float(value)
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+            fail(f"config key {key!r}: expected a list of positive integers, got {value!r}")
+        return list(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            fail(f"config key {key!r}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def defaults_for(method: str, dataset_id: str) -> dict[str, Any]:
+    """Shared defaults, then the method's defaults, then its per-domain values (no overrides)."""
+    if method not in METHODS:
+        fail(f"unknown method {method!r}; allowed: {', '.join(METHODS)}")
+    validate_dataset_id(dataset_id)
+    entry = METHODS[method]
+    config = {**SHARED, **entry.defaults, **entry.domains.get(domain_of(dataset_id), {})}
+    config.update(method=method, env=dataset_id)
+    return config
+
+
+def resolve(method: str, dataset_id: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The fully resolved, validated config of one run."""
+    config = defaults_for(method, dataset_id)
+    for key, value in (overrides or {}).items():
+        if key in ("method", "env"):
+            fail(f"config key {key!r} is chosen by --method/--env (or the sweep's methods/envs), not by an override")
+        if key not in config:
+            fail(f"unknown config key {key!r} for method {method!r}; allowed: {', '.join(sorted(k for k in config if k not in ('method', 'env')))}")
+        config[key] = check_value(key, value, config[key])
+    check_common(config)
+    METHODS[method].agent_class().check_config(config)
+    return config
+
+
+def check_common(config: dict[str, Any]) -> None:
+    positive = ("steps", "log_every", "eval_every", "checkpoint_every", "batch_size", "eval_episodes")
+    for key in positive:
+        if config[key] < 1:
+            fail(f"config key {key!r} must be >= 1, got {config[key]}")
+    for key in ("eval_every", "checkpoint_every"):
+        if config[key] % config["log_every"]:
+            fail(f"config key {key!r} ({config[key]}) must be a multiple of 'log_every' ({config['log_every']})")
+    if config["seed"] < 0:
+        fail(f"config key 'seed' must be >= 0, got {config['seed']}")
+    if not 0.0 < config["discount"] < 1.0:
+        fail(f"config key 'discount' must be in (0, 1), got {config['discount']}")
+    if not 0.0 < config["target_rate"] <= 1.0:
+        fail(f"config key 'target_rate' must be in (0, 1], got {config['target_rate']}")
+    if config["lr"] <= 0:
+        fail(f"config key 'lr' must be > 0, got {config['lr']}")
+    for prefix in ("value", "actor"):
+        probs = [config[f"{prefix}_p_{p}"] for p in ("cur", "traj", "rand")]
+        if min(probs) < 0 or abs(sum(probs) - 1.0) > 1e-6:
+            fail(f"config keys {prefix}_p_cur/_p_traj/_p_rand must be >= 0 and sum to 1, got {probs}")
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """`key=value` strings (values in YAML/JSON syntax: 3, 0.5, true, [256, 256], flow) into a dict."""
+    import yaml
+
+    overrides = {}
+    for pair in pairs:
+        if "=" not in pair:
+            fail(f"--set {pair!r}: expected key=value")
+        key, text = pair.split("=", 1)
+        try:
+            overrides[key.strip()] = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError:
+            fail(f"--set {key}: cannot parse value {text!r}")
+    return overrides
+
+
+def to_json(config: dict[str, Any]) -> str:
+    return json.dumps(config, indent=2, sort_keys=True)

@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# The test suite (README's second command). Runs in the project's virtual environment.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export JAX_PLATFORMS=cpu XLA_FLAGS="${XLA_FLAGS:-} --xla_force_host_platform_device_count=1"
+exec .venv/bin/python -m pytest -q "$@"
