@@ -150,6 +150,18 @@ def expectile_loss(residuals, expectile: float):
     return weight * jnp.square(residuals)
 
 
+def ddpgbc_actor_loss(q, log_prob, alpha: float):
+    """DDPG+BC, the actor loss of CRL and GCIQL (spec §3.2-3.3): -mean(Q) / sg(mean|Q| + 1e-6) - alpha * mean(log pi).
+
+    `q` is the critic at the policy's clipped mean action (critic frozen, gradient through the action);
+    `log_prob` is log pi(a | s, g) of the dataset actions. Dividing by the critic's own scale lets one
+    alpha trade off Q and BC for critics of any magnitude. Returns (loss, q_term, bc_term).
+    """
+    q_term = -q.mean() / jax.lax.stop_gradient(jnp.abs(q).mean() + 1e-6)
+    bc_term = -alpha * log_prob.mean()
+    return q_term + bc_term, q_term, bc_term
+
+
 def awr_weights(advantages, temperature: float, exponent_divides: bool = False):
     """min(exp(alpha * A), 100), or exp(A / alpha) with `exponent_divides` (the paper's notation)."""
     scaled = advantages / temperature if exponent_divides else advantages * temperature
