@@ -66,12 +66,7 @@ def find_dataset_files(dataset_id: str, dataset_dir: str | Path | None = None, d
     directory = Path(dataset_dir or os.environ.get("OGBENCH_DATA_DIR", DEFAULT_DATASET_DIR)).expanduser()
     train, val = dataset_paths(dataset_id, directory)
     if not (train.exists() and val.exists()) and dataset_dir is None and download:
-        try:
-            import ogbench
-
-            ogbench.download_datasets([dataset_id], str(directory))
-        except Exception:  # no network, or the server refused: fall through to the one-line error
-            pass
+        try_download(dataset_id, directory)
     for path in (train, val):
         if not path.exists():
             command = f"hiqc data generate {dataset_id} --out {directory}"
@@ -80,6 +75,25 @@ def find_dataset_files(dataset_id: str, dataset_dir: str | Path | None = None, d
             )
             fail(f"dataset file {path.name} not found in {directory}{remedy}")
     return train, val
+
+
+def try_download(dataset_id: str, directory: Path) -> None:
+    """Fetch a dataset into the OGBench cache with the package's downloader. Without network this
+    fails quietly, leaving nothing behind (no partial file, no new empty directory)."""
+    import contextlib
+    import io
+
+    import ogbench
+
+    created = not directory.exists()
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            ogbench.download_datasets([dataset_id], str(directory))
+    except Exception:  # no network, or the server refused: the caller reports the missing file
+        for partial in directory.glob(f"{dataset_id}*.tmp"):
+            partial.unlink()
+        if created and directory.exists() and not any(directory.iterdir()):
+            directory.rmdir()
 
 
 def load_arrays(dataset_id: str, dataset_dir: str | Path | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
