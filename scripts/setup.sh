@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Set-up on a fresh machine: a virtual environment with the project and its test extras, installed
+# from the project's own files (pyproject.toml); Debian's Chromium for the report's browser test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+  (apt-get update -qq && apt-get install -y -qq chromium >/dev/null 2>&1) \
+    || echo "setup: could not install chromium; the report's browser test will be skipped"
+fi
+[ -x .venv/bin/python ] || python3 -m venv .venv
+.venv/bin/pip install -q --upgrade pip
+.venv/bin/pip install -q -e ".[test]"
