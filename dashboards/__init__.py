@@ -1,0 +1,14 @@
+"""dashboards: the paper's tables and figures, and an HTML report, from a sweep's MLflow runs.
+
+Reads exactly what docs/tracking.md says the sweep layer writes. The layers point one way: this
+package may use `hiqc` and `orchestration`, neither of them uses it.
+
+- `fetch`: paged reading of a sweep's runs and metric histories from MLflow
+- `aggregate`: per-run scores, the method x task table with bootstrap CIs, curves
+- `bootstrap`, `suite_metrics`: percentile-bootstrap CIs, IQM and probability of improvement
+- `tables`, `plots`, `report`: Markdown/CSV/LaTeX/HTML tables, matplotlib figures, report.html
+- `compare`: per-task differences between two methods
+- `cli`: the `report` and `compare` subcommands of `hiqc`
+- `browser`: headless-Chromium screenshots and console checks of a report
+- `demo`: a realistic synthetic sweep in an MLflow store, for trying the pipeline out
+"""

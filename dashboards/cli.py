@@ -1,0 +1,107 @@
+"""`hiqc report` and `hiqc compare`.
+
+:func:`add_subcommands` registers both on the `hiqc` command's subparsers (through the `hiqc.commands`
+entry-point group); each parser's `func(args)` returns the exit status and raises HiqcError on bad
+input, which the `hiqc` command prints as one line with exit status 2. `python -m dashboards.cli
+report ...` runs the same commands on their own, with the same error handling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+from dashboards.aggregate import Column, StepSelection
+from hiqc.errors import HiqcError, fail
+
+
+def parse_step(text: str) -> StepSelection:
+    """`final`, `best` or a non-negative step number."""
+    if text in ("final", "best"):
+        return text
+    if text.isdigit():
+        return int(text)
+    raise argparse.ArgumentTypeError(f"expected final, best or a step number, got {text!r}")
+
+
+def add_subcommands(subparsers) -> None:
+    """Register `report` and `compare` on an argparse subparsers object."""
+    report = subparsers.add_parser(
+        "report", help="tables, plots and an HTML report of a sweep from MLflow",
+        description="Aggregate every run of a sweep into the paper's table (table.md/.csv/.tex), plots "
+                    "(PNG and SVG) and one self-contained report.html.")
+    _add_source_arguments(report)
+    report.add_argument("--out", type=Path, default=None,
+                        help="output directory (default: reports/<experiment>)")
+    report.set_defaults(func=run_report)
+
+    compare = subparsers.add_parser(
+        "compare", help="per-task differences with CIs between two methods of a sweep",
+        description="Print mean(A) - mean(B) per task and overall, with 95% bootstrap CIs.")
+    _add_source_arguments(compare)
+    compare.add_argument("--methods", required=True, metavar="A,B",
+                         help="two registry method names (default variants), e.g. hiqc,hiql")
+    compare.set_defaults(func=run_compare)
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from dashboards.report import generate_report
+    from dashboards.tables import status_text
+
+    out_dir = args.out or Path("reports") / _safe_name(args.experiment)
+    report = generate_report(args.experiment, out_dir, tracking_uri=args.tracking_uri, step=args.step,
+                             sweep=args.sweep)
+    main, variants = report.main, len(report.table.columns) - len(report.main.columns)
+    print(f"wrote {report.html_path} and the tables in {report.out_dir} ({len(main.envs)} tasks x "
+          f"{len(main.columns)} methods" + (f", {variants} variants" if variants else "")
+          + f"; figures: {', '.join(report.figures) or 'none'})")
+    print(status_text(report.table))
+    return 0
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    from dashboards.aggregate import build_table
+    from dashboards.compare import compare_columns, format_comparison
+    from dashboards.fetch import load_sweep
+
+    methods = [name.strip() for name in args.methods.split(",")]
+    if len(methods) != 2 or not all(methods) or methods[0] == methods[1]:
+        fail(f"--methods takes two different method names separated by a comma, got {args.methods!r}")
+    table = build_table(load_sweep(args.experiment, args.tracking_uri, args.sweep), args.step)
+    print(format_comparison(compare_columns(table, Column(methods[0]), Column(methods[1]))))
+    return 0
+
+
+def _add_source_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--experiment", required=True, help="MLflow experiment of the sweep")
+    parser.add_argument("--tracking-uri", dest="tracking_uri", default=None,
+                        help="MLflow tracking URI (default: MLFLOW_TRACKING_URI or MLflow's default)")
+    parser.add_argument("--sweep", default=None,
+                        help="only runs tagged hiqc.sweep=SWEEP (for an experiment shared by several sweeps)")
+    parser.add_argument("--step", type=parse_step, default="final", metavar="final|best|N",
+                        help="which evaluation of each run: the final one (default), the best one "
+                             "(optimistic), or the one at step N")
+
+
+def _safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "experiment"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dashboards.cli", description=__doc__.splitlines()[0])
+    add_subcommands(parser.add_subparsers(dest="command", required=True))
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse printed the usage error
+        return int(exit_.code or 0)
+    try:
+        return int(args.func(args))
+    except HiqcError as err:
+        print(f"hiqc {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,263 @@
+"""Read one sweep's runs from MLflow, exactly as docs/tracking.md says the sweep layer writes them.
+
+Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_sweep`, so
+this is the only module that talks to MLflow. Runs are read with paged `search_runs`; metric histories
+are read only for FINISHED runs (the only ones that enter a table) and only for the metrics the
+dashboards use: the five per-task evaluation metrics and the training-progress metric that tells
+where a run's last step was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import tempfile
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from urllib.parse import urlparse
+
+from dashboards.names import DEFAULT_VARIANT
+from hiqc.errors import fail
+
+EVAL_TASK_METRICS: tuple[str, ...] = tuple(f"eval/task{task}_success" for task in range(1, 6))
+# Logged every log interval, so its last step is the run's last training step.
+PROGRESS_METRIC = "perf/steps_per_second"
+AXIS_TAG_PREFIX = "hiqc.axis."
+SPEC_ARTIFACT = "spec.yaml"
+
+RUNS_PAGE_SIZE = 1000
+# Histories are one request each; a few in flight hide a remote server's latency.
+HISTORY_FETCH_THREADS = 8
+CONNECT_TIMEOUT_S = 10.0
+
+History = tuple[tuple[int, float], ...]
+
+
+@dataclass(frozen=True)
+class TrialRun:
+    """One MLflow run, i.e. one trial (method, env, seed, overrides) of a sweep."""
+
+    run_id: str
+    run_name: str
+    status: str  # MLflow's: RUNNING, SCHEDULED, FINISHED, FAILED, KILLED
+    sweep: str
+    method: str
+    env: str
+    seed: int
+    variant: str
+    axes: dict[str, str]  # grid-axis key -> value, from the `hiqc.axis.<key>` tags
+    git_commit: str | None
+    versions: dict[str, str]  # package -> version, from the `hiqc.versions` tag
+    failure: str | None
+    logged_metrics: frozenset[str]
+    # (step, value) pairs sorted by step, for FINISHED runs only: EVAL_TASK_METRICS and PROGRESS_METRIC.
+    histories: dict[str, History] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SweepRuns:
+    """Every run of one experiment (optionally restricted to one sweep), with the sweep's specs."""
+
+    experiment_name: str
+    experiment_id: str
+    tracking_uri: str
+    sweep_filter: str | None
+    runs: tuple[TrialRun, ...]
+    untagged_run_ids: tuple[str, ...]  # runs without the hiqc.method/env/seed tags: counted, not used
+    specs: dict[str, str | None]  # sweep name -> its spec.yaml (None when no run logged one)
+
+
+def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
+    """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given).
+
+    Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
+    has no runs, or two runs claim the same trial.
+    """
+    uri = tracking_uri or _default_tracking_uri()
+    _check_reachable(uri)
+    from mlflow import MlflowClient  # after the check: importing MLflow takes seconds
+    from mlflow.exceptions import MlflowException
+    from sqlalchemy.exc import SQLAlchemyError
+
+    try:
+        client = MlflowClient(tracking_uri=uri)
+        found = client.get_experiment_by_name(experiment)
+        if found is None:
+            fail(f"no MLflow experiment named {experiment!r} at {uri}")
+        raw_runs = list(_search_all_runs(client, found.experiment_id, sweep))
+        trials, untagged = _parse_runs(raw_runs)
+        if not trials:
+            where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
+            fail(f"no hiqc runs in {where} at {uri}")
+        _check_one_run_per_trial(trials)
+        trials = _with_histories(client, trials)
+        specs = _load_specs(client, trials)
+    except (MlflowException, SQLAlchemyError) as err:
+        fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
+    return SweepRuns(
+        experiment_name=experiment,
+        experiment_id=found.experiment_id,
+        tracking_uri=uri,
+        sweep_filter=sweep,
+        runs=tuple(trials),
+        untagged_run_ids=tuple(untagged),
+        specs=specs,
+    )
+
+
+def _default_tracking_uri() -> str:
+    import mlflow
+
+    return mlflow.get_tracking_uri()
+
+
+def _check_reachable(uri: str) -> None:
+    """Fail fast, in one line, where MLflow would retry for minutes or silently create a new store."""
+    parsed = urlparse(uri)
+    database = sqlite_database_path(uri)
+    if database is not None and not database.is_file():
+        fail(f"no MLflow database at {database} (tracking URI {uri})")  # MLflow would create an empty one
+    if parsed.scheme in ("http", "https"):
+        port = parsed.port or (443 if parsed.scheme == "https" else 80)
+        try:
+            with socket.create_connection((parsed.hostname, port), timeout=CONNECT_TIMEOUT_S):
+                pass
+        except OSError as err:
+            fail(f"cannot reach MLflow tracking server {parsed.hostname}:{port} ({uri}): {err.strerror or err}")
+
+
+def sqlite_database_path(uri: str) -> Path | None:
+    """The file of a `sqlite:///relative.db` or `sqlite:////absolute.db` URI; None for other stores."""
+    parsed = urlparse(uri)
+    if parsed.scheme != "sqlite" or parsed.path in ("", "/", "/:memory:"):
+        return None
+    return Path(parsed.path[1:])
+
+
+def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:
+    from mlflow.entities import ViewType
+
+    if sweep and "'" in sweep:
+        fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
+    filter_string = f"tags.`hiqc.sweep` = '{sweep}'" if sweep else ""
+    page_token = None
+    while True:
+        page = client.search_runs(
+            [experiment_id], filter_string=filter_string, run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=RUNS_PAGE_SIZE, order_by=["attributes.start_time ASC"], page_token=page_token,
+        )
+        yield from page
+        page_token = page.token
+        if not page_token:
+            return
+
+
+def _parse_runs(raw_runs: list) -> tuple[list[TrialRun], list[str]]:
+    trials, untagged = [], []
+    for run in raw_runs:
+        tags = run.data.tags
+        if not all(key in tags for key in ("hiqc.method", "hiqc.env", "hiqc.seed")):
+            untagged.append(run.info.run_id)
+            continue
+        try:
+            seed = int(tags["hiqc.seed"])
+        except ValueError:
+            fail(f"run {run.info.run_id} has a non-integer hiqc.seed tag {tags['hiqc.seed']!r}")
+        trials.append(TrialRun(
+            run_id=run.info.run_id,
+            run_name=run.info.run_name or run.info.run_id,
+            status=run.info.status,
+            sweep=tags.get("hiqc.sweep", ""),
+            method=tags["hiqc.method"],
+            env=tags["hiqc.env"],
+            seed=seed,
+            variant=tags.get("hiqc.variant", DEFAULT_VARIANT),
+            axes={key[len(AXIS_TAG_PREFIX):]: value for key, value in sorted(tags.items())
+                  if key.startswith(AXIS_TAG_PREFIX)},
+            git_commit=tags.get("hiqc.git_commit"),
+            versions=_parse_versions(tags.get("hiqc.versions")),
+            failure=tags.get("hiqc.failure"),
+            logged_metrics=frozenset(run.data.metrics),
+        ))
+    return trials, untagged
+
+
+def _parse_versions(raw: str | None) -> dict[str, str]:
+    if not raw:
+        return {}
+    try:
+        versions = json.loads(raw)
+    except json.JSONDecodeError:
+        return {"(unparsable hiqc.versions tag)": raw}
+    return {str(name): str(version) for name, version in sorted(versions.items())}
+
+
+def _check_one_run_per_trial(trials: list[TrialRun]) -> None:
+    seen: dict[tuple, TrialRun] = {}
+    for trial in trials:
+        key = (trial.method, trial.env, trial.seed, trial.variant)
+        if key in seen:
+            other = seen[key]
+            fail(f"runs {other.run_id} (sweep {other.sweep!r}) and {trial.run_id} (sweep {trial.sweep!r}) "
+                 f"are both {trial.run_name}; one run per trial is expected (pick one sweep with --sweep)")
+        seen[key] = trial
+
+
+def _with_histories(client, trials: list[TrialRun]) -> list[TrialRun]:
+    wanted = [(trial, key) for trial in trials if trial.status == "FINISHED"
+              for key in (*EVAL_TASK_METRICS, PROGRESS_METRIC) if key in trial.logged_metrics]
+
+    def fetch(item: tuple[TrialRun, str]) -> History:
+        trial, key = item
+        points = client.get_metric_history(trial.run_id, key)
+        return tuple(sorted((int(point.step), float(point.value)) for point in points))
+
+    with ThreadPoolExecutor(max_workers=HISTORY_FETCH_THREADS) as pool:
+        fetched = list(pool.map(fetch, wanted))
+    histories: dict[str, dict[str, History]] = {}
+    for (trial, key), history in zip(wanted, fetched):
+        histories.setdefault(trial.run_id, {})[key] = history
+    return [replace(trial, histories=histories.get(trial.run_id, {})) for trial in trials]
+
+
+def _load_specs(client, trials: list[TrialRun]) -> dict[str, str | None]:
+    """One spec per sweep: every trial of a sweep logs the same spec.yaml."""
+    from mlflow.exceptions import MlflowException
+
+    first_run_of_sweep: dict[str, TrialRun] = {}
+    for trial in trials:
+        first_run_of_sweep.setdefault(trial.sweep, trial)
+    specs: dict[str, str | None] = {}
+    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, _artifact_progress_bar_off():
+        for sweep_name, trial in sorted(first_run_of_sweep.items()):
+            try:
+                local = client.download_artifacts(trial.run_id, SPEC_ARTIFACT, tmp)
+                specs[sweep_name] = Path(local).read_text(encoding="utf-8")
+            except (MlflowException, OSError):
+                specs[sweep_name] = None  # shown as "not logged" in the provenance
+    return specs
+
+
+@contextmanager
+def _artifact_progress_bar_off() -> Iterator[None]:
+    """MLflow draws a progress bar on stderr for every download; a report command should not."""
+    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
+    previous = os.environ.get(name)
+    os.environ[name] = "false"
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = previous
+
+
+def _first_sentence(text: str) -> str:
+    """MLflow's and SQLAlchemy's messages run over many lines; the first sentence says what went wrong."""
+    line = text.strip().splitlines()[0] if text.strip() else "unknown error"
+    return line.split(". ")[0][:300]

@@ -1,0 +1,329 @@
+"""`hiqc report` / `hiqc compare` against a real local MLflow store written exactly as docs/tracking.md says.
+
+The store holds three methods on two tasks with three seeds, with known per-task success values, plus a
+RUNNING run, a FAILED run, a missing trial, a run without hiqc tags, a Gaussian-policy ablation and a
+chunk-size grid. The expected cells below are the means of those values and scipy's percentile bootstrap.
+"""
+
+import csv
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from dashboards import cli
+from dashboards.aggregate import FAILED, MISSING, NO_EVAL, RUNNING, USED, Column, build_table
+from dashboards.compare import compare_columns
+from dashboards.fetch import load_sweep
+
+ANTMAZE, SCENE = "antmaze-large-navigate-v0", "scene-play-v0"
+TASKS = [f"eval/task{task}_success" for task in range(1, 6)]
+FINAL_STEP = 1000
+R = 10_000
+
+# Per-run success (mean over the five tasks) at the final step, by (method, env, variant) and seed.
+FINAL_SCORES = {
+    ("gcbc", ANTMAZE, "default"): {0: 0.30, 1: 0.34},  # seed 2 is RUNNING
+    ("gcbc", SCENE, "default"): {0: 0.10, 1: 0.12, 2: 0.14},
+    ("hiql", ANTMAZE, "default"): {0: 0.79, 1: 0.806, 2: 0.81},  # mean 0.802: shown as 80, ties with HiQC
+    ("hiql", SCENE, "default"): {0: 0.40, 1: 0.50},  # seed 2 has no run at all
+    ("hiqc", ANTMAZE, "default"): {0: 0.80, 1: 0.80, 2: 0.80},  # all equal: a point interval
+    ("hiqc", SCENE, "default"): {0: 0.60, 1: 0.70},  # seed 2 FAILED
+    ("hiqc", ANTMAZE, "policy=gaussian"): {0: 0.50, 1: 0.56},
+    ("hiqc", SCENE, "chunk_size=1"): {0: 0.30, 1: 0.36},
+    ("hiqc", SCENE, "chunk_size=10"): {0: 0.62, 1: 0.66},
+}
+# Mid-training success where it differs from half the final one: HIQL seed 0 on scene peaks early.
+MIDWAY_SCORES = {("hiql", SCENE, "default", 0): 0.55}
+# This run evaluated at step 400 instead of 500.
+OFF_SCHEDULE = ("hiqc", ANTMAZE, "default", 1)
+
+
+def task_values(score: float) -> list[float]:
+    """Five per-task rates whose mean is `score` (up to float rounding)."""
+    return [score + 0.02, score - 0.02, score + 0.01, score - 0.01, score] if 0.02 <= score <= 0.98 else [score] * 5
+
+
+def run_score(score: float) -> float:
+    """What the dashboards compute for a run: the mean of its five task metrics."""
+    return float(np.mean(task_values(score)))
+
+
+def log_trial(client, experiment_id, method, env, seed, scores_by_step, *, status="FINISHED", variant="default",
+              axes=None, failure=None, sweep="unit-sweep"):
+    """One run with exactly the tags, params, metrics and artifacts of docs/tracking.md."""
+    overrides = {} if variant == "default" else dict([variant.split("=")])
+    overrides_json = json.dumps(overrides, sort_keys=True)
+    tags = {
+        "hiqc.sweep": sweep, "hiqc.method": method, "hiqc.env": env, "hiqc.seed": str(seed),
+        "hiqc.trial_key": hashlib.sha256(f"{sweep}{method}{env}{seed}{overrides_json}".encode()).hexdigest()[:16],
+        "hiqc.variant": variant, "hiqc.overrides": overrides_json, "hiqc.git_commit": "abc1234",
+        "hiqc.versions": json.dumps({"jax": "0.7.2", "mlflow": "3.18.0", "hiqc": "0.1.0"}, sort_keys=True),
+        **{f"hiqc.axis.{key}": value for key, value in (axes or {}).items()},
+    }
+    if failure:
+        tags["hiqc.failure"] = failure
+    suffix = "" if variant == "default" else f"/{variant}"
+    run_id = client.create_run(experiment_id, tags=tags, run_name=f"{method}/{env}/s{seed}{suffix}").info.run_id
+    for key, value in {"method": method, "env": env, "seed": seed, "steps": FINAL_STEP, **overrides}.items():
+        client.log_param(run_id, key, value)
+    from mlflow.entities import Metric
+
+    metrics = []
+    for step, score in scores_by_step.items():
+        values = task_values(score)
+        metrics += [Metric(key, value, 0, step) for key, value in zip(TASKS, values)]
+        metrics.append(Metric("eval/overall_success", float(np.mean(values)), 0, step))
+    last_step = max(scores_by_step)
+    for step in range(250, last_step + 1, 250):
+        metrics += [Metric("train/value_loss", 1.0 / step, 0, step), Metric("perf/steps_per_second", 900.0, 0, step)]
+    client.log_batch(run_id, metrics=metrics)
+    client.log_text(run_id, json.dumps({"method": method}), "config.json")
+    client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", "spec.yaml")
+    if status != "RUNNING":
+        client.set_terminated(run_id, status=status)
+    return run_id
+
+
+def history(method, env, variant, seed, final):
+    midway_step = 400 if (method, env, variant, seed) == OFF_SCHEDULE else 500
+    midway = MIDWAY_SCORES.get((method, env, variant, seed), final / 2)
+    return {1: 0.0, midway_step: midway, FINAL_STEP: final}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from mlflow import MlflowClient
+
+    root = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{root}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("unit-sweep", artifact_location=(root / "artifacts").as_uri())
+    for (method, env, variant), scores in FINAL_SCORES.items():
+        axes = {"chunk_size": variant.split("=")[1]} if variant.startswith("chunk_size") else None
+        for seed, final in scores.items():
+            log_trial(client, experiment_id, method, env, seed, history(method, env, variant, seed, final),
+                      variant=variant, axes=axes)
+    log_trial(client, experiment_id, "gcbc", ANTMAZE, 2, {1: 0.0, 500: 0.2}, status="RUNNING")
+    log_trial(client, experiment_id, "hiqc", SCENE, 2, {1: 0.0, 500: 0.3}, status="FAILED",
+              failure="loss became NaN at step 600")
+    client.create_run(experiment_id, run_name="someone's notebook run")  # no hiqc tags
+
+    no_finished = client.create_experiment("nothing-finished", artifact_location=(root / "a2").as_uri())
+    log_trial(client, no_finished, "gcbc", ANTMAZE, 0, {1: 0.0}, status="RUNNING", sweep="nothing-finished")
+    log_trial(client, no_finished, "gcbc", ANTMAZE, 1, {1: 0.0}, status="FAILED", sweep="nothing-finished")
+
+    broken = client.create_experiment("metric-missing", artifact_location=(root / "a3").as_uri())
+    log_trial(client, broken, "gcbc", ANTMAZE, 0, {1: 0.1, FINAL_STEP: 0.5}, sweep="metric-missing")
+    bad_id = log_trial(client, broken, "gcbc", ANTMAZE, 1, {1: 0.1}, sweep="metric-missing")
+    client.delete_run(bad_id)  # soft-deleted runs are not read
+    bad = client.create_run(broken, tags={"hiqc.method": "gcbc", "hiqc.env": ANTMAZE, "hiqc.seed": "2",
+                                          "hiqc.variant": "default", "hiqc.sweep": "metric-missing"},
+                            run_name=f"gcbc/{ANTMAZE}/s2").info.run_id
+    for key in TASKS[:2] + TASKS[3:]:  # eval/task3_success never logged
+        client.log_metric(bad, key, 0.5, step=FINAL_STEP)
+    client.set_terminated(bad, status="FINISHED")
+    return uri
+
+
+@pytest.fixture(scope="module")
+def report_dir(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert cli.main(["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--out", str(out)]) == 0
+    return out
+
+
+def scipy_ci(scores):
+    if len(set(scores)) == 1:
+        return scores[0], scores[0]
+    result = stats.bootstrap((np.array(scores),), np.mean, n_resamples=R, confidence_level=0.95,
+                             method="percentile", random_state=np.random.default_rng(0))
+    return result.confidence_interval.low, result.confidence_interval.high
+
+
+def read_cells(report_dir):
+    with open(report_dir / "cells.csv", newline="") as handle:
+        return {(row["env"], row["method"], row["variant"]): row for row in csv.DictReader(handle)}
+
+
+def test_markdown_table_has_the_expected_cells_and_bolding(report_dir):
+    lines = (report_dir / "table.md").read_text().splitlines()
+    assert lines[:5] == [
+        "| Task | GCBC | HIQL | HiQC |",
+        "|---|---|---|---|",
+        "| antmaze-large | 32 [30,34] (n=2) | **80 [79,81]** | **80 [80,80]** |",
+        "| scene-play | 12 [10,14] | 45 [40,50] (n=2) | **65 [60,70] (n=2)** |",
+        "| **Overall** | 22 [20,24] | 63 [60,65] | **73 [70,75]** |",
+    ]
+
+
+def test_csv_and_latex_tables_have_the_same_cells(report_dir):
+    rows = list(csv.reader((report_dir / "table.csv").read_text().splitlines()))
+    assert rows == [["Task", "GCBC", "HIQL", "HiQC"],
+                    ["antmaze-large", "32 [30,34] (n=2)", "80 [79,81]", "80 [80,80]"],
+                    ["scene-play", "12 [10,14]", "45 [40,50] (n=2)", "65 [60,70] (n=2)"],
+                    ["Overall", "22 [20,24]", "63 [60,65]", "73 [70,75]"]]
+    tex = (report_dir / "table.tex").read_text()
+    assert r"antmaze-large & 32 [30,34] (n=2) & \textbf{80 [79,81]} & \textbf{80 [80,80]} \\" in tex
+    assert r"Overall & 22 [20,24] & 63 [60,65] & \textbf{73 [70,75]} \\" in tex
+    assert r"\begin{tabular}{lccc}" in tex and r"\toprule" in tex
+
+
+def test_cell_means_and_intervals_equal_scipys_percentile_bootstrap(report_dir):
+    cells = read_cells(report_dir)
+    for (method, env, variant), scores in FINAL_SCORES.items():
+        row = cells[(env, method, variant)]
+        expected = [run_score(score) for score in scores.values()]
+        assert float(row["mean"]) == pytest.approx(np.mean(expected), abs=1e-12)
+        assert (float(row["ci_low"]), float(row["ci_high"])) == pytest.approx(scipy_ci(expected), abs=1e-12)
+        assert row["seeds"] == " ".join(map(str, scores))
+
+
+def test_overall_is_the_mean_of_task_means_with_a_stratified_interval(report_dir):
+    cells = read_cells(report_dir)
+    hiqc = [[run_score(s) for s in FINAL_SCORES[("hiqc", env, "default")].values()] for env in (ANTMAZE, SCENE)]
+    overall = cells[("Overall", "hiqc", "default")]
+    assert float(overall["mean"]) == pytest.approx(np.mean([np.mean(task) for task in hiqc]))
+    # antmaze is constant (0.80), so the interval is (0.80 + scene's interval) / 2.
+    low, high = scipy_ci(hiqc[1])
+    assert float(overall["ci_low"]) == pytest.approx((0.80 + low) / 2)
+    assert float(overall["ci_high"]) == pytest.approx((0.80 + high) / 2)
+
+
+def test_running_failed_and_missing_trials_are_counted_not_averaged(report_dir):
+    cells = read_cells(report_dir)
+    gcbc_antmaze = cells[(ANTMAZE, "gcbc", "default")]
+    assert (gcbc_antmaze[USED], gcbc_antmaze[RUNNING], gcbc_antmaze["expected_seeds"]) == ("2", "1", "3")
+    assert cells[(SCENE, "hiqc", "default")][FAILED] == "1"
+    assert cells[(SCENE, "hiql", "default")][MISSING] == "1"
+    assert cells[(ANTMAZE, "hiqc", "policy=gaussian")]["expected_seeds"] == "2"  # a variant's own seeds
+    markdown = (report_dir / "table.md").read_text()
+    assert "Trials: 18 expected; 15 used, 1 running, 1 failed, 1 missing." in markdown
+    assert "10000 resamples" in markdown and "cells marked n=" in markdown
+    page = (report_dir / "report.html").read_text()
+    assert "loss became NaN at step 600" in page
+    assert "have no hiqc.method/env/seed tags" in page
+    assert "Missing trials" in page
+
+
+def test_report_has_figures_as_png_and_svg_embedded_without_network(report_dir):
+    for stem in ("aggregate", "improvement", "learning_curves", "sensitivity_chunk_size", "policy_ablation"):
+        assert (report_dir / "plots" / f"{stem}.png").stat().st_size > 1000
+        assert (report_dir / "plots" / f"{stem}.svg").read_text().lstrip().startswith("<?xml")
+    page = (report_dir / "report.html").read_text()
+    assert page.count('src="data:image/png;base64,') == 5
+    assert "http://" not in page.replace("http://www.w3.org", "") and "https://" not in page
+    assert "name: unit-sweep" in page and "abc1234" in page and "3.18.0 (23)" in page
+    assert not list(report_dir.glob(".report-partial-*"))
+
+
+def test_variants_table_puts_ablation_and_grid_next_to_the_default(report_dir):
+    page = (report_dir / "report.html").read_text()
+    variants = page[page.index('id="variants"'):page.index('id="aggregate-metrics"')]
+    assert "HiQC (policy=gaussian)" in variants and "HiQC (chunk_size=10)" in variants
+    assert "<strong>65 [60,70] (n=2)</strong>" in variants  # HiQC's default beats both grid points on scene
+
+
+def test_best_step_is_optimistic_and_says_so(store):
+    table = build_table(load_sweep("unit-sweep", store), "best")
+    hiql_scene = table.cell(SCENE, Column("hiql"))
+    assert hiql_scene.scores == pytest.approx((run_score(0.55), run_score(0.50)))
+    assert hiql_scene.steps == (500, FINAL_STEP)
+    from dashboards.tables import caption
+
+    assert "optimistic" in caption(table)
+
+
+def test_exact_step_counts_runs_without_it_as_no_eval(store):
+    table = build_table(load_sweep("unit-sweep", store), 500)
+    hiqc_antmaze = table.cell(ANTMAZE, Column("hiqc"))
+    assert hiqc_antmaze.seeds == (0, 2)
+    assert hiqc_antmaze.status_counts[NO_EVAL] == 1
+    assert any("no evaluation at step 500" in issue.detail for issue in table.issues)
+
+
+def test_compare_prints_per_task_differences_with_scipy_intervals(store, capsys):
+    table = build_table(load_sweep("unit-sweep", store))
+    comparison = compare_columns(table, Column("hiqc"), Column("gcbc"))
+    a = np.array([run_score(s) for s in FINAL_SCORES[("hiqc", SCENE, "default")].values()])
+    b = np.array([run_score(s) for s in FINAL_SCORES[("gcbc", SCENE, "default")].values()])
+    expected = stats.bootstrap((a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis), n_resamples=R,
+                               method="percentile", random_state=np.random.default_rng(0)).confidence_interval
+    scene = comparison.tasks[1]
+    assert scene.difference.value == pytest.approx(a.mean() - b.mean())
+    assert (scene.difference.low, scene.difference.high) == pytest.approx((expected.low, expected.high))
+
+    assert cli.main(["compare", "--experiment", "unit-sweep", "--tracking-uri", store, "--methods", "hiqc,gcbc"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["Task", "HiQC", "GCBC", "HiQC", "-", "GCBC"]
+    assert lines[2].split()[:5] == ["antmaze-large", "80", "[80,80]", "32", "[30,34]"]
+    assert lines[3].split()[-3:] == ["+53", f"[+{round(100 * expected.low)},+{round(100 * expected.high)}]", "*"]
+    assert lines[4].startswith("Overall (2 tasks)")
+
+
+def test_compare_rejects_an_unknown_method(store, capsys):
+    argv = ["compare", "--experiment", "unit-sweep", "--tracking-uri", store, "--methods", "hiqc,nope"]
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err.strip() == (
+        "hiqc compare: error: method 'nope' has no default runs in this sweep (methods: gcbc, hiql, hiqc)")
+
+
+@pytest.mark.parametrize("experiment, uri_of, message", [
+    ("no-such-sweep", lambda store: store, "no MLflow experiment named 'no-such-sweep'"),
+    ("unit-sweep", lambda store: "sqlite:////nonexistent/mlflow.db", "no MLflow database at /nonexistent/mlflow.db"),
+    ("unit-sweep", lambda store: "http://127.0.0.1:9", "cannot reach MLflow tracking server 127.0.0.1:9"),
+    ("nothing-finished", lambda store: store, "no FINISHED run of experiment 'nothing-finished' has an evaluation "
+                                              "at step final (1 running, 1 failed)"),
+    ("metric-missing", lambda store: store, "is FINISHED but has no eval/task3_success"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys, experiment, uri_of, message):
+    out = tmp_path / "out"
+    assert cli.main(["report", "--experiment", experiment, "--tracking-uri", uri_of(store), "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and error.startswith("hiqc report: error: ") and message in error
+    assert not out.exists()
+
+
+def test_a_failed_render_leaves_the_previous_report_and_no_partial_files(store, tmp_path, monkeypatch):
+    from dashboards import report
+
+    out = tmp_path / "out"
+    sweep = load_sweep("unit-sweep", store)
+    report.write_report(sweep, out, n_resamples=200)
+    before = (out / "report.html").read_text()
+
+    def broken_latex(table):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(report, "to_latex", broken_latex)
+    with pytest.raises(RuntimeError):
+        report.write_report(sweep, out, n_resamples=200)
+    assert (out / "report.html").read_text() == before
+    assert not list(out.glob(".report-partial-*"))
+
+
+def test_subcommands_plug_into_an_argparse_parser():
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="hiqc")
+    cli.add_subcommands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["report", "--experiment", "e", "--step", "5000"])
+    assert (args.func, args.step, args.tracking_uri) == (cli.run_report, 5000, None)
+    assert parser.parse_args(["compare", "--experiment", "e", "--methods", "a,b", "--step", "best"]).step == "best"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["report", "--experiment", "e", "--step", "last"])
+
+
+def test_module_runs_standalone_with_one_line_errors(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "dashboards.cli", "report", "--experiment", "x",
+         "--tracking-uri", f"sqlite:///{tmp_path}/absent.db", "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert result.returncode == 2
+    assert result.stderr == f"hiqc report: error: no MLflow database at {tmp_path}/absent.db " \
+                            f"(tracking URI sqlite:///{tmp_path}/absent.db)\n"
