@@ -1,77 +1,169 @@
 """Evaluation in the real OGBench environments (spec §4.1), batched over episodes.
 
-All episodes of all five evaluation tasks run together, in lockstep: every `action_horizon` steps one
-jitted policy call acts for the whole batch (finished episodes included, so the call keeps one shape
-and compiles once), and each live environment executes its actions open-loop. An episode's score is
-the env's `success` flag at its last step (the evaluation envs terminate on success).
+The episodes of all five evaluation tasks run together on a pool of environments (`hiqc.env_pool`):
+every live episode gets its next `action_horizon` actions from one jitted policy call, and each env
+executes its chunk open-loop. When an episode ends its env starts the next pending episode, so a pool
+smaller than the number of episodes stays full. An episode's score is the env's `success` flag at its
+last step (the evaluation envs terminate on success).
+
+Each episode is reset with its own seed and draws its policy noise from its own key (episode index,
+call index), so its result does not depend on the pool size, the number of worker processes, or which
+episodes share a policy call: one env stepping the episodes one at a time (the reference's sequential
+evaluation) gives the same scores as the batched pool.
 """
 
 from __future__ import annotations
+
+import functools
+import time
+import weakref
 
 import jax
 import numpy as np
 
 from hiqc.agents.base import Agent
-from hiqc.data import env_name_of
+from hiqc.data import domain_of, env_name_of
+from hiqc.env_pool import LocalEnvs, WorkerEnvs, make_env
+
+__all__ = ["Evaluator", "TASK_IDS", "make_env"]
 
 TASK_IDS = (1, 2, 3, 4, 5)
+# A maze env costs ~2 MB and ~30 ms to build, so the pool holds every episode. A manipulation env costs
+# ~150 MB and ~1 s, and its physics (~3-4 ms a step) outweighs a batched policy call many times over,
+# so a few envs per process keep the cores busy.
+MANIPULATION_DOMAINS = ("cube", "scene", "puzzle")
+MANIPULATION_ENVS_PER_PROCESS = 8
+# Policy calls are padded to a power of two of at least this many rows (one compile per size).
+MIN_CALL_ROWS = 8
 
 
-def make_env(dataset_id: str):
-    import ogbench
+def default_env_count(dataset_id: str, episodes: int, workers: int) -> int:
+    if domain_of(dataset_id) in MANIPULATION_DOMAINS:
+        return min(episodes, MANIPULATION_ENVS_PER_PROCESS * max(workers, 1))
+    return episodes
 
-    return ogbench.make_env_and_datasets(dataset_id, env_only=True)
+
+def call_rows(live: int, capacity: int) -> int:
+    """Rows of a policy call for `live` episodes: a power of two, at most the pool size."""
+    return min(capacity, max(MIN_CALL_ROWS, 1 << (live - 1).bit_length()))
+
+
+def episode_actions(agent: Agent, params, observations, goals, keys):
+    """`agent.act` for each row with its own key: [n, action_horizon, action_dim]."""
+
+    def one(observation, goal, key):
+        return agent.act(params, observation[None], goal[None], key)[0]
+
+    return jax.vmap(one)(observations, goals, keys)
+
+
+def episode_keys(base_key, episodes, calls):
+    """The key of policy call `calls[i]` of episode `episodes[i]`."""
+    return jax.vmap(lambda e, c: jax.random.fold_in(jax.random.fold_in(base_key, e), c))(episodes, calls)
 
 
 class Evaluator:
-    """Reusable evaluation of one agent in one environment: the envs and the compiled policy are kept
-    between calls. Results are deterministic for a given seed (env resets and policy noise are seeded)."""
+    """Reusable evaluation of one agent in one environment: the envs (and worker processes) and the
+    compiled policy are kept between calls. Results are deterministic for a given seed.
 
-    def __init__(self, agent: Agent, dataset_id: str, episodes_per_task: int, seed: int = 0, tasks=TASK_IDS):
+    envs: how many environments step together (default: every episode for the mazes, 8 per process
+    for the manipulation envs). workers: 0 steps them in this process; W > 0 in W persistent worker
+    processes, each owning a block of the envs, for envs whose physics dominates. Call `close` (or use
+    the evaluator as a context manager) to end the workers.
+    """
+
+    def __init__(self, agent: Agent, dataset_id: str, episodes_per_task: int, seed: int = 0, tasks=TASK_IDS,
+                 envs: int | None = None, workers: int = 0):
         self.agent = agent
         self.dataset_id = dataset_id
         self.env_name = env_name_of(dataset_id)
         self.episodes_per_task = episodes_per_task
         self.seed = seed
         self.tasks = tuple(tasks)
-        self.envs: list = []
-        self.policy = jax.jit(agent.act)
+        self.workers = workers
+        self.env_count = min(envs or default_env_count(dataset_id, len(self.episode_tasks()), workers), len(self.episode_tasks()))
+        self.pool: LocalEnvs | WorkerEnvs | None = None
+        self.policy = jax.jit(functools.partial(episode_actions, agent))
+        self.keys = jax.jit(episode_keys)
         self.policy_calls = 0
+        # Wall-clock seconds in policy calls and in env resets and steps, over all evaluations.
+        self.seconds = {"policy": 0.0, "physics": 0.0}
 
     def episode_tasks(self) -> np.ndarray:
         return np.repeat(np.asarray(self.tasks), self.episodes_per_task)
 
-    def reset(self) -> tuple[np.ndarray, np.ndarray]:
-        tasks = self.episode_tasks()
-        if not self.envs:
-            self.envs = [make_env(self.dataset_id) for _ in tasks]
-        observations, goals = [], []
-        for index, (env, task) in enumerate(zip(self.envs, tasks)):
-            ob, info = env.reset(seed=self.seed * 100_003 + index, options={"task_id": int(task), "render_goal": False})
-            observations.append(ob)
-            goals.append(info["goal"])
-        return np.asarray(observations, np.float32), np.asarray(goals, np.float32)
+    def environments(self) -> LocalEnvs | WorkerEnvs:
+        if self.pool is None:
+            if self.workers:
+                self.pool = WorkerEnvs(self.dataset_id, self.env_count, self.workers)
+                weakref.finalize(self, self.pool.close)
+            else:
+                self.pool = LocalEnvs(self.dataset_id, self.env_count)
+        return self.pool
 
-    def evaluate(self, params, step: int = 0) -> dict[str, float]:
-        """Success rate per task (`task1` .. `task5`) and `overall` (the mean of the task rates)."""
-        observations, goals = self.reset()
-        n = len(self.envs)
-        alive = np.ones(n, bool)
-        success = np.zeros(n, np.float32)
-        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), step)
-        horizon = self.agent.action_horizon
-        t = 0
-        while alive.any():
-            if t % horizon == 0:
-                actions = np.asarray(self.policy(params, observations, goals, jax.random.fold_in(key, t)))
-                self.policy_calls += 1
-            for e in np.nonzero(alive)[0]:
-                ob, _, terminated, truncated, info = self.envs[e].step(actions[e, t % horizon])
-                observations[e] = ob
-                success[e] = info["success"]
-                alive[e] = not (terminated or truncated)
-            t += 1
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def act(self, params, base_key, episodes, calls, observations, goals) -> np.ndarray:
+        """Actions of the live episodes from one policy call, padded to a compiled row count."""
+        live = len(episodes)
+        rows = np.arange(call_rows(live, self.env_count)) % live
+        started = time.perf_counter()
+        keys = self.keys(base_key, episodes[rows], calls[rows])
+        actions = np.asarray(self.policy(params, observations[rows], goals[rows], keys))[:live]
+        self.seconds["policy"] += time.perf_counter() - started
+        self.policy_calls += 1
+        return actions
+
+    def evaluate(self, params, step: int = 0, seed: int | None = None) -> dict[str, float]:
+        """Success rate per task (`task1` .. `task5`) and `overall` (the mean of the task rates).
+
+        `seed` (default: the evaluator's) seeds the env resets and the policy noise.
+        """
+        seed = self.seed if seed is None else seed
         tasks = self.episode_tasks()
+        n = len(tasks)
+        pool = self.environments()
+        reset_seeds = seed * 100_003 + np.arange(n)
+        base_key = jax.random.fold_in(jax.random.PRNGKey(seed), step)
+        running = np.full(len(pool), -1)  # the episode in each env, -1 when the env is idle
+        observations = np.zeros((len(pool), self.agent.obs_dim), np.float32)
+        goals = np.zeros_like(observations)
+        calls = np.zeros(n, np.int32)
+        success = np.zeros(n, np.float32)
+        next_episode = 0
+
+        def start(envs):
+            """Start the next pending episodes in `envs`; envs left over at the end stay idle."""
+            nonlocal next_episode
+            envs = envs[: n - next_episode]
+            if len(envs):
+                episodes = np.arange(next_episode, next_episode + len(envs))
+                next_episode += len(envs)
+                started = time.perf_counter()
+                observations[envs], goals[envs] = pool.reset(envs, reset_seeds[episodes], tasks[episodes])
+                self.seconds["physics"] += time.perf_counter() - started
+                running[envs] = episodes
+
+        start(np.arange(len(pool)))
+        while (running >= 0).any():
+            envs = np.nonzero(running >= 0)[0]
+            episodes = running[envs]
+            actions = self.act(params, base_key, episodes, calls[episodes], observations[envs], goals[envs])
+            calls[episodes] += 1
+            started = time.perf_counter()
+            observations[envs], success[episodes], done = pool.step(envs, actions)
+            self.seconds["physics"] += time.perf_counter() - started
+            running[envs[done]] = -1
+            start(envs[done])
         results = {f"task{task}": float(success[tasks == task].mean()) for task in self.tasks}
         results["overall"] = float(np.mean([results[f"task{task}"] for task in self.tasks]))
         return results

@@ -1,0 +1,148 @@
+"""Evaluation environments stepped as one batch, in this process or in persistent worker processes.
+
+A pool holds a fixed number of OGBench environments (slots). `reset` starts episodes in some slots and
+`step` runs one chunk of actions open-loop in some slots, each env stopping early when its episode ends.
+`WorkerEnvs` gives each of W processes a contiguous block of the slots: one command goes to every
+worker that owns a slot of the call before any reply is read, so the workers' physics runs in parallel.
+Both pools run the same `LocalEnvs` code, so their results are identical.
+
+This module does not import JAX: a worker process only needs numpy and the environments.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import traceback
+
+import numpy as np
+
+
+def make_env(dataset_id: str):
+    import ogbench
+
+    return ogbench.make_env_and_datasets(dataset_id, env_only=True)
+
+
+class LocalEnvs:
+    """`count` environments in this process."""
+
+    def __init__(self, dataset_id: str, count: int):
+        self.envs = [make_env(dataset_id) for _ in range(count)]
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, slots: np.ndarray, seeds: np.ndarray, tasks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Start an episode of task `tasks[i]`, reset with `seeds[i]`, in each slot; (observations, goals)."""
+        observations, goals = [], []
+        for slot, seed, task in zip(slots, seeds, tasks):
+            ob, info = self.envs[slot].reset(seed=int(seed), options={"task_id": int(task), "render_goal": False})
+            observations.append(ob)
+            goals.append(info["goal"])
+        return np.asarray(observations, np.float32), np.asarray(goals, np.float32)
+
+    def step(self, slots: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Execute `actions[i]` ([horizon, action_dim]) in slot `slots[i]`, stopping at the episode's end.
+
+        Returns the observations after the chunk, the env's `success` flag at its last step, and whether
+        the episode ended (terminated on success or truncated at the time limit).
+        """
+        observations, successes, done = [], np.zeros(len(slots), bool), np.zeros(len(slots), bool)
+        for i, (slot, chunk) in enumerate(zip(slots, actions)):
+            for action in chunk:
+                ob, _, terminated, truncated, info = self.envs[slot].step(action)
+                successes[i] = bool(info["success"])
+                done[i] = terminated or truncated
+                if done[i]:
+                    break
+            observations.append(ob)
+        return np.asarray(observations, np.float32), successes, done
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def serve(connection, dataset_id: str, count: int) -> None:
+    """A worker's main loop: build `count` envs, then answer (method, args) commands until "close"."""
+    try:
+        envs = LocalEnvs(dataset_id, count)
+        connection.send(("ok", None))
+    except Exception:
+        connection.send(("error", traceback.format_exc()))
+        return
+    while True:
+        method, args = connection.recv()
+        if method == "close":
+            envs.close()
+            connection.send(("ok", None))
+            return
+        try:
+            connection.send(("ok", getattr(envs, method)(*args)))
+        except Exception:
+            connection.send(("error", traceback.format_exc()))
+
+
+class WorkerError(RuntimeError):
+    """An environment raised inside a worker process; the message carries the worker's traceback."""
+
+
+class WorkerEnvs:
+    """`count` environments split over `workers` persistent processes (spawned, so no JAX state is
+    forked). Call `close` when done; the processes are daemons, so they also end with this process."""
+
+    def __init__(self, dataset_id: str, count: int, workers: int):
+        context = multiprocessing.get_context("spawn")
+        blocks = np.array_split(np.arange(count), min(workers, count))
+        self.owner = np.concatenate([np.full(len(block), w) for w, block in enumerate(blocks)])
+        self.local = np.concatenate([np.arange(len(block)) for block in blocks])
+        self.count = count
+        self.connections, self.processes = [], []
+        for block in blocks:
+            parent, child = context.Pipe()
+            process = context.Process(target=serve, args=(child, dataset_id, len(block)), daemon=True)
+            process.start()
+            self.connections.append(parent)
+            self.processes.append(process)
+        for connection in self.connections:
+            self.receive(connection)
+
+    def __len__(self) -> int:
+        return self.count
+
+    @staticmethod
+    def receive(connection):
+        status, value = connection.recv()
+        if status == "error":
+            raise WorkerError(f"an evaluation environment failed in a worker process:\n{value}")
+        return value
+
+    def call(self, method: str, slots: np.ndarray, *per_slot: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Run `method` on each worker's share of `slots` in parallel; outputs in the order of `slots`."""
+        owners = self.owner[slots]
+        shares = [(w, np.nonzero(owners == w)[0]) for w in range(len(self.connections))]
+        shares = [(w, rows) for w, rows in shares if len(rows)]
+        for w, rows in shares:
+            self.connections[w].send((method, (self.local[slots[rows]], *(x[rows] for x in per_slot))))
+        outputs = None
+        for w, rows in shares:
+            part = self.receive(self.connections[w])
+            if outputs is None:
+                outputs = [np.empty((len(slots),) + p.shape[1:], p.dtype) for p in part]
+            for out, p in zip(outputs, part):
+                out[rows] = p
+        return tuple(outputs)
+
+    def reset(self, slots, seeds, tasks):
+        return self.call("reset", slots, seeds, tasks)
+
+    def step(self, slots, actions):
+        return self.call("step", slots, actions)
+
+    def close(self) -> None:
+        for connection, process in zip(self.connections, self.processes):
+            if process.is_alive():
+                connection.send(("close", ()))
+                self.receive(connection)
+            process.join()
+        self.connections, self.processes = [], []
