@@ -2,8 +2,9 @@
 
 `make_update` compiles `steps` gradient steps into one call: a `lax.scan` whose body samples a batch
 on the device, takes the gradient of the method's loss, applies Adam and moves the Polyak targets.
-Metrics are averaged on the device and fetched once per call. The loop (`train`) is the same for
-`hiqc train` and a sweep trial: it reports through callbacks and knows nothing of Ray or MLflow.
+Metrics are averaged on the device and fetched once per call. The loop (`train`, or `train_seeds` for
+several seeds vmapped in one process) is the same for `hiqc train` and a sweep trial: it reports through
+callbacks and knows nothing of Ray or MLflow.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -18,6 +20,7 @@ from typing import Any, Callable
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from hiqc import checkpoint
@@ -25,6 +28,7 @@ from hiqc.agents.base import Agent
 from hiqc.data import load_arrays, to_device
 from hiqc.data.dataset import Dataset
 from hiqc.data.sampler import sample_batch
+from hiqc.errors import fail
 
 
 @flax.struct.dataclass
@@ -63,10 +67,23 @@ def init_state(agent: Agent, seed: int) -> TrainState:
     )
 
 
-def train_step(agent: Agent, state: TrainState, data: Dataset) -> tuple[TrainState, dict]:
-    """One gradient step on a batch sampled on the device."""
-    rng, key_batch, key_loss = jax.random.split(state.rng, 3)
-    batch = sample_batch(key_batch, data, agent.sampler_config())
+def stack_states(states: list[TrainState]) -> TrainState:
+    """States of several seeds on a leading seed axis (the input of a `vmap_seeds` update)."""
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+
+
+def seed_state(state: TrainState, index: int) -> TrainState:
+    """Seed `index` of a stacked state."""
+    return jax.tree_util.tree_map(lambda leaf: leaf[index], state)
+
+
+def init_states(agent: Agent, seeds: list[int]) -> TrainState:
+    """Fresh states of `seeds`, stacked; seed i starts exactly as `init_state(agent, seeds[i])`."""
+    return stack_states([init_state(agent, seed) for seed in seeds])
+
+
+def gradient_step(agent: Agent, state: TrainState, batch: dict, key_loss: jax.Array, rng: jax.Array) -> tuple[TrainState, dict]:
+    """One gradient step on a given batch; `rng` becomes the state's key for the next step."""
     (loss, metrics), grads = jax.value_and_grad(agent.loss, has_aux=True)(state.params, state.target_params, batch, key_loss)
     updates, opt_state = make_optimizer(agent.config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -79,6 +96,13 @@ def train_step(agent: Agent, state: TrainState, data: Dataset) -> tuple[TrainSta
     )
     metrics = {**metrics, "total_loss": loss}
     return TrainState(params, target_params, opt_state, rng, state.step + 1), metrics
+
+
+def train_step(agent: Agent, state: TrainState, data: Dataset) -> tuple[TrainState, dict]:
+    """One gradient step on a batch sampled on the device."""
+    rng, key_batch, key_loss = jax.random.split(state.rng, 3)
+    batch = sample_batch(key_batch, data, agent.sampler_config())
+    return gradient_step(agent, state, batch, key_loss, rng)
 
 
 def make_update(agent: Agent, steps: int, vmap_seeds: bool = False) -> Callable:
@@ -100,8 +124,9 @@ def make_update(agent: Agent, steps: int, vmap_seeds: bool = False) -> Callable:
     return jax.jit(update, donate_argnums=0)
 
 
-def make_validation_loss(agent: Agent) -> Callable:
-    """Loss metrics on one batch of the validation split (no gradient step)."""
+def make_validation_loss(agent: Agent, vmap_seeds: bool = False) -> Callable:
+    """Loss metrics on one batch of the validation split (no gradient step); with `vmap_seeds`, of each
+    seed of a stacked state."""
 
     def validation(state, data):
         key = jax.random.fold_in(state.rng, 1)
@@ -109,7 +134,35 @@ def make_validation_loss(agent: Agent) -> Callable:
         loss, metrics = agent.loss(state.params, state.target_params, batch, jax.random.fold_in(key, 2))
         return {**metrics, "total_loss": loss}
 
+    if vmap_seeds:
+        validation = jax.vmap(validation, in_axes=(0, None))
     return jax.jit(validation)
+
+
+DEFAULT_COMPILATION_CACHE = "~/.cache/hiqc/jax"
+
+
+def enable_compilation_cache(directory: str | Path | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache, so that a process compiling what an earlier one
+    compiled (trial 2 onward of a method on a sweep worker) loads the executables from disk.
+
+    `directory` defaults to $HIQC_COMPILATION_CACHE, else ~/.cache/hiqc/jax (keep it node-local: the
+    cache is trusted code). `HIQC_COMPILATION_CACHE=off` turns it off. Without `directory`, a cache
+    directory the caller already configured in JAX is kept. Returns the directory in use, or None.
+    """
+    if directory is None:
+        if jax.config.jax_compilation_cache_dir:
+            return Path(jax.config.jax_compilation_cache_dir)
+        directory = os.environ.get("HIQC_COMPILATION_CACHE", DEFAULT_COMPILATION_CACHE)
+        if directory.strip().lower() in ("", "off", "0", "false", "none"):
+            return None
+    path = Path(directory).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # JAX's default threshold (1 s) would skip the policy, validation and sampler executables, which
+    # take a few hundred milliseconds each and add up to seconds per trial.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    return path
 
 
 @dataclasses.dataclass
@@ -150,65 +203,162 @@ def train(
     callbacks: Callbacks | None = None,
     progress: bool = True,
     arrays: tuple[dict, dict] | None = None,
+    *,
+    eval_workers: int = 0,
 ) -> dict:
     """Train one run to `config['steps']`, resuming from `out_dir`'s checkpoint when there is one.
 
     Returns the last evaluation's results ({task: success, 'overall': success}). `arrays` are the
-    (train, val) host arrays when the caller already loaded them.
+    (train, val) host arrays when the caller already loaded them; `eval_workers` as in `Evaluator`.
+    """
+    return train_seeds(config, [config["seed"]], [out_dir], [callbacks or Callbacks()], progress, arrays,
+                       eval_workers=eval_workers)[0]
+
+
+@dataclasses.dataclass
+class SeedRun:
+    """One seed's run inside `train_seeds`: its own directory, callbacks, metrics log and state."""
+
+    seed: int
+    out_dir: Path
+    callbacks: Callbacks
+    state: TrainState
+    step: int
+    log: MetricsLog
+    last_eval: dict
+
+
+def train_seeds(
+    config: dict,
+    seeds: list[int],
+    out_dirs: list[str | Path],
+    callbacks: list[Callbacks] | None = None,
+    progress: bool = True,
+    arrays: tuple[dict, dict] | None = None,
+    *,
+    eval_workers: int = 0,
+) -> list[dict]:
+    """Train `config` once per seed in one process: the seeds' train states are stacked on a leading
+    axis and advanced by one vmapped update, with the dataset in device memory once.
+
+    Seed `seeds[i]` is its own run: `out_dirs[i]` holds its config (with that seed), metrics log and
+    checkpoint; it is evaluated with its own seed and reports through `callbacks[i]`, just as `train`
+    would run it alone (the numbers agree up to float rounding). A restart resumes every seed from its
+    own checkpoint; seeds restored behind the others (a crash between two checkpoint writes) first
+    train on their own up to the others' step. Any seed's `should_stop` stops all of them. A seed whose
+    loss becomes non-finite leaves the group while the others go on; at the end TrainingDiverged names
+    it. Returns each seed's last evaluation.
     """
     from hiqc.evaluate import Evaluator
 
-    callbacks = callbacks or Callbacks()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
+    seeds = list(seeds)
+    callbacks = list(callbacks) if callbacks is not None else [Callbacks() for _ in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or not len(out_dirs) == len(callbacks) == len(seeds):
+        fail(f"train_seeds needs distinct seeds with one out_dir and one Callbacks each; got seeds {seeds}, "
+             f"{len(out_dirs)} out_dirs and {len(callbacks)} callbacks")
+    enable_compilation_cache()
     train_arrays, val_arrays = arrays or load_arrays(config["env"], config["dataset_dir"])
     obs_dim, action_dim = train_arrays["observations"].shape[1], train_arrays["actions"].shape[1]
     agent = make_agent(config, obs_dim, action_dim)
     data = to_device(train_arrays, agent.start_horizon, agent.narrow_goal_rows)
     val_data = to_device(val_arrays, agent.start_horizon, agent.narrow_goal_rows)
 
-    state = init_state(agent, config["seed"])
-    ckpt_dir = out_dir / "checkpoint"
-    if checkpoint.exists(ckpt_dir):
-        state, _ = checkpoint.restore(ckpt_dir, state)
-    step = int(state.step)
-    log = MetricsLog(out_dir / "metrics.jsonl", step)
-    evaluator = Evaluator(agent, config["env"], config["eval_episodes"], seed=config["seed"])
-    validation = make_validation_loss(agent)
-    updates: dict[int, Callable] = {}
+    runs = []
+    for seed, out_dir, seed_callbacks in zip(seeds, out_dirs, callbacks):
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(json.dumps({**config, "seed": seed}, indent=2, sort_keys=True))
+        state = init_state(agent, seed)
+        if checkpoint.exists(out_dir / "checkpoint"):
+            state, _ = checkpoint.restore(out_dir / "checkpoint", state)
+        step = int(state.step)
+        runs.append(SeedRun(seed, out_dir, seed_callbacks, state, step, MetricsLog(out_dir / "metrics.jsonl", step), {}))
+
     total, every = config["steps"], config["log_every"]
-    last_eval: dict = {}
+    updates: dict[tuple[int, bool], Callable] = {}
+    validations = {vmapped: make_validation_loss(agent, vmapped) for vmapped in (False, True)}
+    diverged: dict[int, TrainingDiverged] = {}
 
-    def run_eval(at_step):
-        nonlocal last_eval
-        last_eval = evaluator.evaluate(state.params, at_step)
-        log.write(at_step, "eval", last_eval)
-        callbacks.on_eval(at_step, last_eval)
+    def run_eval(run: SeedRun, at_step: int, params) -> None:
+        run.last_eval = evaluator.evaluate(params, at_step, seed=run.seed)
+        run.log.write(at_step, "eval", run.last_eval)
+        run.callbacks.on_eval(at_step, run.last_eval)
         if progress:
-            print(f"[eval] step {at_step}: " + ", ".join(f"{k} {v:.2f}" for k, v in last_eval.items()), flush=True)
+            print(f"[eval] seed {run.seed} step {at_step}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.last_eval.items()), flush=True)
 
-    if step == 0 and config["eval_at_start"]:
-        run_eval(0)
-    while step < total and not callbacks.should_stop():
-        n = min(every, total - step)
-        if n not in updates:
-            updates[n] = make_update(agent, n)
-        started = time.perf_counter()
-        state, metrics = updates[n](state, data)
-        metrics = {f"train/{k}": float(v) for k, v in jax.device_get(metrics).items()}
-        step += n
-        metrics["perf/steps_per_second"] = n / (time.perf_counter() - started)
-        check_finite(step, metrics)
-        metrics.update({f"val/{k}": float(v) for k, v in jax.device_get(validation(state, val_data)).items()})
-        log.write(step, "train", metrics)
-        callbacks.on_metrics(step, metrics)
-        if progress:
-            print(f"[train] step {step}/{total}: loss {metrics['train/total_loss']:.4f} "
-                  f"({metrics['perf/steps_per_second']:.0f} steps/s)", flush=True)
-        if step % config["eval_every"] == 0 or step == total:
-            run_eval(step)
-        if step % config["checkpoint_every"] == 0 or step == total:
-            path = checkpoint.save(ckpt_dir, state, {"step": step, "method": config["method"], "env": config["env"]})
-            callbacks.on_checkpoint(step, path)
-    return last_eval
+    def seed_metrics(values: dict, index: int | None) -> dict:
+        return {k: float(v if index is None else v[index]) for k, v in values.items()}
+
+    def train_group(group: list[SeedRun], until: int) -> bool:
+        """Advance `group` (all at one step) to `until`; True when a callback asked to stop."""
+        step = group[0].step
+        state = stack_states([run.state for run in group]) if len(group) > 1 else group[0].state
+        stop = False
+        while step < until and not (stop := any(run.callbacks.should_stop() for run in runs)):
+            vmapped = len(group) > 1
+            n = min(every, until - step)
+            if (n, vmapped) not in updates:
+                updates[n, vmapped] = make_update(agent, n, vmap_seeds=vmapped)
+            started = time.perf_counter()
+            state, train_metrics = updates[n, vmapped](state, data)
+            train_metrics = jax.device_get(train_metrics)
+            seconds = time.perf_counter() - started
+            step += n
+            val_metrics = jax.device_get(validations[vmapped](state, val_data))
+            healthy = []
+            for index, run in enumerate(group):
+                at = index if vmapped else None
+                metrics = {f"train/{k}": v for k, v in seed_metrics(train_metrics, at).items()}
+                metrics["perf/steps_per_second"] = n / seconds
+                try:
+                    check_finite(step, metrics)
+                except TrainingDiverged as error:
+                    diverged[run.seed] = error
+                    continue
+                metrics.update({f"val/{k}": v for k, v in seed_metrics(val_metrics, at).items()})
+                run.log.write(step, "train", metrics)
+                run.callbacks.on_metrics(step, metrics)
+                healthy.append(index)
+            if progress:
+                losses = ", ".join(f"{v:.4f}" for v in np.atleast_1d(train_metrics["total_loss"]))
+                print(f"[train] step {step}/{total}: loss {losses} ({n / seconds:.0f} steps/s"
+                      + (f" for each of {len(group)} seeds)" if vmapped else ")"), flush=True)
+            if len(healthy) < len(group):
+                group = [group[i] for i in healthy]
+                if vmapped:
+                    state = jax.tree_util.tree_map(lambda leaf: leaf[np.asarray(healthy)], state)
+                    if len(group) == 1:
+                        state = seed_state(state, 0)
+                if not group:
+                    return False
+            for index, run in enumerate(group):
+                run_state = seed_state(state, index) if len(group) > 1 else state
+                if step % config["eval_every"] == 0 or step == total:
+                    run_eval(run, step, run_state.params)
+                if step % config["checkpoint_every"] == 0 or step == total:
+                    meta = {"step": step, "method": config["method"], "env": config["env"], "seed": run.seed}
+                    run.callbacks.on_checkpoint(step, checkpoint.save(run.out_dir / "checkpoint", run_state, meta))
+        for index, run in enumerate(group):
+            run.state = seed_state(state, index) if len(group) > 1 else state
+            run.step = step
+        return stop
+
+    with Evaluator(agent, config["env"], config["eval_episodes"], seed=seeds[0], workers=eval_workers) as evaluator:
+        if config["eval_at_start"]:
+            for run in runs:
+                if run.step == 0:
+                    run_eval(run, 0, run.state.params)
+        while True:
+            active = [run for run in runs if run.seed not in diverged and run.step < total]
+            if not active:
+                break
+            behind = min(run.step for run in active)
+            group = [run for run in active if run.step == behind]
+            until = min([run.step for run in active if run.step > behind] + [total])
+            if train_group(group, until):
+                break
+    if diverged:
+        if len(seeds) == 1:
+            raise diverged[seeds[0]]
+        raise TrainingDiverged("; ".join(f"seed {seed}: {error}" for seed, error in sorted(diverged.items())))
+    return [run.last_eval for run in runs]
