@@ -162,14 +162,12 @@ class Curve:
     mean: np.ndarray
     low: np.ndarray  # lowest seed at each step
     high: np.ndarray  # highest seed at each step
-    n_runs: int
 
 
 @dataclass(frozen=True)
 class SensitivityPoint:
     axis_value: str
     estimate: Estimate
-    n_seeds: int
 
 
 @dataclass(frozen=True)
@@ -298,7 +296,7 @@ def learning_curves(sweep: SweepRuns) -> dict[tuple[str, Column], Curve]:
         steps = np.array(sorted(set().union(*per_run)))
         values = np.array([[scores.get(int(step), np.nan) for step in steps] for scores in per_run])
         curves[key] = Curve(steps=steps, mean=np.nanmean(values, axis=0), low=np.nanmin(values, axis=0),
-                            high=np.nanmax(values, axis=0), n_runs=len(per_run))
+                            high=np.nanmax(values, axis=0))
     return curves
 
 
@@ -320,7 +318,7 @@ def sensitivity_curves(sweep: SweepRuns, step: StepSelection = "final",
     grouped: dict[tuple, list[SensitivityPoint]] = defaultdict(list)
     for (axis, method, env, fixed, value), values in scores.items():
         grouped[(axis, method, env, fixed)].append(
-            SensitivityPoint(value, mean_ci(values, n_resamples, bootstrap_seed), len(values)))
+            SensitivityPoint(value, mean_ci(values, n_resamples, bootstrap_seed)))
     curves = [SensitivityCurve(axis, method, env, fixed,
                                tuple(sorted(points, key=lambda point: axis_value_sort_key(point.axis_value))))
               for (axis, method, env, fixed), points in grouped.items()]

@@ -22,7 +22,7 @@ import struct
 import tempfile
 from collections import Counter, defaultdict
 from dataclasses import dataclass
-from datetime import UTC, datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from matplotlib.figure import Figure
@@ -50,7 +50,16 @@ from dashboards.plots import (
     sensitivity_figure,
 )
 from dashboards.suite_metrics import SuiteSummary, summarize
-from dashboards.tables import cells_csv, format_estimate, status_text, to_csv, to_html, to_latex, to_markdown
+from dashboards.tables import (
+    cells_csv,
+    format_estimate,
+    seed_count_text,
+    status_text,
+    to_csv,
+    to_html,
+    to_latex,
+    to_markdown,
+)
 
 REPORT_FILE = "report.html"
 PLOTS_DIR = "plots"
@@ -297,7 +306,8 @@ def _provenance_html(sweep: SweepRuns, table: ResultTable) -> str:
                        for package, counts in sorted(versions.items())])
         if versions else '<p class="note">No run has an hiqc.versions tag.</p>',
         "<h3>Seeds</h3>",
-        f'<p class="note">{html.escape(_seed_summary(table))} Seeds used by each method: see Runs.</p>',
+        f'<p class="note">{html.escape(seed_count_text(table).capitalize())}; the seeds each method used are '
+        f"listed under Runs.</p>",
     ]
     for sweep_name, spec in sorted(sweep.specs.items()):
         parts.append(f"<h3>Sweep spec: {html.escape(sweep_name or '(untagged sweep)')}</h3>")
@@ -309,12 +319,6 @@ def _provenance_html(sweep: SweepRuns, table: ResultTable) -> str:
 def _png_width(png: bytes) -> int:
     """Width in pixels from the PNG header (the IHDR chunk comes first: bytes 16-19)."""
     return struct.unpack(">I", png[16:20])[0]
-
-
-def _seed_summary(table: ResultTable) -> str:
-    counts = table.seed_counts
-    return "Used seeds per cell: " + ", ".join(f"{n} seeds in {cells} cell{'s' if cells != 1 else ''}"
-                                               for n, cells in sorted(counts.items(), reverse=True)) + "."
 
 
 def _simple_table(header: list[str], rows: list[list[str]], escape_header: bool = True,

@@ -4,8 +4,8 @@ Cells read like the paper's: success in percent, rounded half up to an integer, 
 brackets, `87 [81,92]`. The best cell of each task row (and of the Overall row) is bold, every cell
 that ties with it at the shown precision too. A cell with fewer used seeds than expected says how many
 it has, `87 [81,92] (n=3)`; a cell with none shows an em dash. The caption states the step selection,
-the CI method, the number of resamples and the seed counts; the footer counts every trial that is not
-in a mean.
+the CI method, the number of resamples and the seed counts; the footer accounts for every expected
+trial: used in a mean, running, failed, killed, without an evaluation at the selected step, or missing.
 """
 
 from __future__ import annotations
@@ -66,13 +66,13 @@ def bold_cells(table: ResultTable) -> set[tuple[str, Column]]:
 def caption(table: ResultTable) -> str:
     if table.step == "final":
         steps = table.selected_steps
-        at = f"step {steps[0]}" if len(steps) == 1 else f"steps {steps[0]}-{steps[-1]}"
+        at = f"step {steps[0]:,}" if len(steps) == 1 else f"steps {steps[0]:,} to {steps[-1]:,}"
         when = f"the final evaluation of each run ({at})"
     elif table.step == "best":
         when = ("the best evaluation of each run over its history (optimistic: the checkpoint is "
                 "picked on the same evaluations that are reported)")
     else:
-        when = f"the evaluation at step {table.step}"
+        when = f"the evaluation at step {table.step:,}"
     return (f"Success rate (%) at {when}, averaged over the five evaluation tasks of each environment, "
             f"then over seeds (FINISHED runs only). Brackets: {CONFIDENCE_LEVEL:.0%} CI, percentile "
             f"bootstrap over seeds with {table.n_resamples} resamples; {seed_count_text(table)}. "

@@ -8,6 +8,7 @@ chunk-size grid. The expected cells below are the means of those values and scip
 import csv
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -70,9 +71,9 @@ def log_trial(client, experiment_id, method, env, seed, scores_by_step, *, statu
         tags["hiqc.failure"] = failure
     suffix = "" if variant == "default" else f"/{variant}"
     run_id = client.create_run(experiment_id, tags=tags, run_name=f"{method}/{env}/s{seed}{suffix}").info.run_id
-    for key, value in {"method": method, "env": env, "seed": seed, "steps": FINAL_STEP, **overrides}.items():
-        client.log_param(run_id, key, value)
-    from mlflow.entities import Metric
+    from mlflow.entities import Metric, Param
+
+    config = {"method": method, "env": env, "seed": seed, "steps": FINAL_STEP, **overrides}
 
     metrics = []
     for step, score in scores_by_step.items():
@@ -82,7 +83,7 @@ def log_trial(client, experiment_id, method, env, seed, scores_by_step, *, statu
     last_step = max(scores_by_step)
     for step in range(250, last_step + 1, 250):
         metrics += [Metric("train/value_loss", 1.0 / step, 0, step), Metric("perf/steps_per_second", 900.0, 0, step)]
-    client.log_batch(run_id, metrics=metrics)
+    client.log_batch(run_id, metrics=metrics, params=[Param(key, str(value)) for key, value in config.items()])
     client.log_text(run_id, json.dumps({"method": method}), "config.json")
     client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", "spec.yaml")
     if status != "RUNNING":
@@ -128,6 +129,10 @@ def store(tmp_path_factory):
     for key in TASKS[:2] + TASKS[3:]:  # eval/task3_success never logged
         client.log_metric(bad, key, 0.5, step=FINAL_STEP)
     client.set_terminated(bad, status="FINISHED")
+
+    duplicated = client.create_experiment("duplicated", artifact_location=(root / "a4").as_uri())
+    for sweep in ("first", "second"):
+        log_trial(client, duplicated, "gcbc", ANTMAZE, 0, {FINAL_STEP: 0.5}, sweep=sweep)
     return uri
 
 
@@ -229,6 +234,15 @@ def test_variants_table_puts_ablation_and_grid_next_to_the_default(report_dir):
     assert "<strong>65 [60,70] (n=2)</strong>" in variants  # HiQC's default beats both grid points on scene
 
 
+def test_runs_are_read_page_by_page(store, monkeypatch):
+    from dashboards import fetch
+
+    monkeypatch.setattr(fetch, "RUNS_PAGE_SIZE", 4)
+    paged = load_sweep("unit-sweep", store)
+    assert len(paged.runs) == 23 and len({run.run_id for run in paged.runs}) == 23
+    assert len(paged.untagged_run_ids) == 1
+
+
 def test_best_step_is_optimistic_and_says_so(store):
     table = build_table(load_sweep("unit-sweep", store), "best")
     hiql_scene = table.cell(SCENE, Column("hiql"))
@@ -273,38 +287,78 @@ def test_compare_rejects_an_unknown_method(store, capsys):
         "hiqc compare: error: method 'nope' has no default runs in this sweep (methods: gcbc, hiql, hiqc)")
 
 
-@pytest.mark.parametrize("experiment, uri_of, message", [
-    ("no-such-sweep", lambda store: store, "no MLflow experiment named 'no-such-sweep'"),
-    ("unit-sweep", lambda store: "sqlite:////nonexistent/mlflow.db", "no MLflow database at /nonexistent/mlflow.db"),
-    ("unit-sweep", lambda store: "http://127.0.0.1:9", "cannot reach MLflow tracking server 127.0.0.1:9"),
-    ("nothing-finished", lambda store: store, "no FINISHED run of experiment 'nothing-finished' has an evaluation "
-                                              "at step final (1 running, 1 failed)"),
-    ("metric-missing", lambda store: store, "is FINISHED but has no eval/task3_success"),
+@pytest.mark.parametrize("experiment, uri_of, extra, message", [
+    ("no-such-sweep", lambda store: store, [], "no MLflow experiment named 'no-such-sweep'"),
+    ("unit-sweep", lambda store: "sqlite:////nonexistent/mlflow.db", [],
+     "no MLflow database at /nonexistent/mlflow.db"),
+    ("unit-sweep", lambda store: "http://127.0.0.1:9", [], "cannot reach MLflow tracking server 127.0.0.1:9"),
+    ("unit-sweep", lambda store: store, ["--sweep", "other"],
+     "no hiqc runs in experiment 'unit-sweep' for sweep 'other'"),
+    ("nothing-finished", lambda store: store, [], "no FINISHED run of experiment 'nothing-finished' has an "
+                                                  "evaluation at step final (1 running, 1 failed)"),
+    ("metric-missing", lambda store: store, [], "is FINISHED but has no eval/task3_success"),
+    ("duplicated", lambda store: store, [], "one run per trial is expected (pick one sweep with --sweep)"),
 ])
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys, experiment, uri_of, message):
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys, experiment, uri_of, extra, message):
     out = tmp_path / "out"
-    assert cli.main(["report", "--experiment", experiment, "--tracking-uri", uri_of(store), "--out", str(out)]) == 2
+    argv = ["report", "--experiment", experiment, "--tracking-uri", uri_of(store), "--out", str(out), *extra]
+    assert cli.main(argv) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and error.startswith("hiqc report: error: ") and message in error
     assert not out.exists()
 
 
-def test_a_failed_render_leaves_the_previous_report_and_no_partial_files(store, tmp_path, monkeypatch):
+def test_one_sweep_of_a_shared_experiment_can_be_picked(store):
+    sweep = load_sweep("duplicated", store, sweep="second")
+    assert [run.sweep for run in sweep.runs] == ["second"]
+
+
+def test_final_step_must_be_the_runs_last_step():
+    from dashboards.aggregate import select_score
+    from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, TrialRun
+
+    evals = {key: ((1, 0.1), (500, 0.4)) for key in EVAL_TASK_METRICS}
+    run = TrialRun(run_id="r", run_name="gcbc/x/s0", status="FINISHED", sweep="s", method="gcbc", env="x", seed=0,
+                   variant="default", axes={}, git_commit=None, versions={}, failure=None,
+                   logged_metrics=frozenset(evals), histories={**evals, PROGRESS_METRIC: ((250, 9.0), (1000, 9.0))})
+    assert select_score(run, "final") == "last evaluation at step 500, before the run's last step 1000"
+    assert select_score(run, "best") == (500, pytest.approx(0.4))
+    assert select_score(run, 1) == (1, pytest.approx(0.1))
+
+
+def test_a_failed_render_leaves_the_previous_report_and_no_partial_files(store, report_dir, tmp_path,
+                                                                          monkeypatch):
     from dashboards import report
 
     out = tmp_path / "out"
-    sweep = load_sweep("unit-sweep", store)
-    report.write_report(sweep, out, n_resamples=200)
-    before = (out / "report.html").read_text()
+    shutil.copytree(report_dir, out)
+    before = {path.relative_to(out): path.read_bytes() for path in out.rglob("*") if path.is_file()}
 
-    def broken_latex(table):
-        raise RuntimeError("disk full")
+    def disk_full(*args):
+        raise OSError("No space left on device")
 
-    monkeypatch.setattr(report, "to_latex", broken_latex)
-    with pytest.raises(RuntimeError):
-        report.write_report(sweep, out, n_resamples=200)
-    assert (out / "report.html").read_text() == before
+    monkeypatch.setattr(report, "save_figure", disk_full)
+    with pytest.raises(OSError):
+        report.write_report(load_sweep("unit-sweep", store), out, n_resamples=200)
+    assert {path.relative_to(out): path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
     assert not list(out.glob(".report-partial-*"))
+
+
+def test_demo_sweep_follows_the_tracking_contract(store):
+    from dashboards.demo import DemoSweep, write_demo_sweep
+
+    demo = DemoSweep(experiment="demo", methods=("gcbc", "hiqc"), envs=(SCENE,), seeds=(0, 1), eval_every=500_000,
+                     log_every=500_000, running=(("gcbc", SCENE, 1),), failed=(), missing=(("hiqc", SCENE, 1),))
+    write_demo_sweep(store, demo)
+    sweep = load_sweep("demo", store)
+    assert {run.variant for run in sweep.runs} == {"default", "policy=gaussian", "chunk_size=1", "chunk_size=5",
+                                                   "chunk_size=10", "chunk_size=25", "subgoal_steps=10",
+                                                   "subgoal_steps=25", "subgoal_steps=50", "subgoal_steps=100"}
+    assert {run.axes.get("chunk_size") for run in sweep.runs} == {None, "1", "5", "10", "25"}
+    assert sweep.specs["demo"].startswith("# synthetic demo sweep")
+    table = build_table(sweep, n_resamples=200)
+    assert table.cell(SCENE, Column("gcbc")).status_counts[RUNNING] == 1
+    assert table.cell(SCENE, Column("hiqc")).missing_seeds == (1,)
 
 
 def test_subcommands_plug_into_an_argparse_parser():

@@ -1,7 +1,7 @@
 """The report opens in headless Chromium with no console errors and no network access, and shows the table.
 
-The report comes from a small synthetic sweep (dashboards.demo) in a real sqlite MLflow store, through
-the same pipeline as `hiqc report`.
+The report is written by the real pipeline (`dashboards.report.write_report`) from runs built in memory,
+which skips creating an MLflow store (test_dashboards.py covers reading one).
 """
 
 from pathlib import Path
@@ -11,23 +11,37 @@ import pytest
 from PIL import Image
 
 from dashboards.browser import CHROMIUM, open_in_chromium
-from dashboards.demo import DemoSweep, write_demo_sweep
-from dashboards.report import generate_report
+from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, SweepRuns, TrialRun
+from dashboards.report import write_report
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.is_file(), reason=f"no Chromium at {CHROMIUM} (apt-get install chromium)")
 
 ANTMAZE, SCENE = "antmaze-large-navigate-v0", "scene-play-v0"
+STEPS = (1, 500, 1000)
+
+
+def trial(method, env, seed, final, status="FINISHED", variant="default"):
+    histories = {}
+    if status == "FINISHED":
+        histories = {key: tuple((step, final * step / STEPS[-1]) for step in STEPS) for key in EVAL_TASK_METRICS}
+        histories[PROGRESS_METRIC] = tuple((step, 900.0) for step in STEPS)
+    return TrialRun(
+        run_id=f"{method}{env}{seed}{variant}", run_name=f"{method}/{env}/s{seed}", status=status, sweep="browser",
+        method=method, env=env, seed=seed, variant=variant, axes={}, git_commit="abc1234",
+        versions={"mlflow": "3.18.0"}, failure="loss became NaN" if status == "FAILED" else None,
+        logged_metrics=frozenset(histories), histories=histories)
 
 
 @pytest.fixture(scope="module")
 def report_html(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("browser")
-    uri = f"sqlite:///{root}/mlflow.db"
-    demo = DemoSweep(experiment="browser-demo", methods=("gcbc", "hiql", "hiqc"), envs=(ANTMAZE, SCENE), seeds=(0, 1),
-                     eval_every=250_000, log_every=250_000, sensitivity=False,
-                     running=(("gcbc", SCENE, 1),), failed=(("hiql", ANTMAZE, 0),), missing=())
-    write_demo_sweep(uri, demo)
-    return generate_report("browser-demo", root / "report", tracking_uri=uri, n_resamples=1_000).html_path
+    finals = {"gcbc": 0.2, "hiql": 0.5, "hiqc": 0.7}
+    runs = [trial(method, env, seed, final + 0.03 * seed) for method, final in finals.items()
+            for env in (ANTMAZE, SCENE) for seed in range(3) if (method, env, seed) != ("hiql", SCENE, 2)]
+    runs += [trial("hiql", SCENE, 2, 0.0, status="FAILED"), trial("gcbc", ANTMAZE, 3, 0.0, status="RUNNING")]
+    runs += [trial("hiqc", env, seed, 0.4, variant="policy=gaussian") for env in (ANTMAZE, SCENE) for seed in range(2)]
+    sweep = SweepRuns(experiment_name="browser", experiment_id="1", tracking_uri="sqlite:///unused.db",
+                      sweep_filter=None, runs=tuple(runs), untagged_run_ids=(), specs={"browser": "name: browser\n"})
+    return write_report(sweep, tmp_path_factory.mktemp("report"), n_resamples=1_000).html_path
 
 
 def test_report_renders_the_table_without_console_errors(report_html, tmp_path):
