@@ -127,8 +127,7 @@ def sensitivity_figure(curves: Sequence[SensitivityCurve], axis: str) -> Figure 
     for curve in curves:
         x = [position[point.axis_value] for point in curve.points]
         y = np.array([100 * point.estimate.value for point in curve.points])
-        error = np.array([[100 * (point.estimate.value - point.estimate.low) for point in curve.points],
-                          [100 * (point.estimate.high - point.estimate.value) for point in curve.points]])
+        error = _error_bars([point.estimate for point in curve.points])
         fixed = ", ".join(f"{key}={value}" for key, value in curve.fixed_axes)
         label = f"{method_name(curve.method)} on {env_name(curve.env)}" + (f" ({fixed})" if fixed else "")
         axes.errorbar(x, y, yerr=error, marker="o", capsize=3, label=label)
@@ -167,11 +166,17 @@ def policy_ablation_figure(table: ResultTable) -> Figure | None:
 def _bars(axes, positions: np.ndarray, estimates: Sequence[Estimate], colors: Sequence, width: float = 0.7,
           label: str | None = None) -> None:
     values = np.array([100 * estimate.value for estimate in estimates])
-    error = np.array([[100 * (estimate.value - estimate.low) for estimate in estimates],
-                      [100 * (estimate.high - estimate.value) for estimate in estimates]])
+    error = _error_bars(estimates)
     axes.bar(positions, values, width=width, color=colors, yerr=error, capsize=4, label=label,
              error_kw={"elinewidth": 1.2})
     axes.set_ylim(0, max(100.0, float(np.max(values + error[1])) + 2))
+
+
+def _error_bars(estimates: Sequence[Estimate]) -> np.ndarray:
+    """matplotlib's (2, n) yerr in percent; clipped at 0 because float noise can put a bound past the mean."""
+    error = np.array([[estimate.value - estimate.low for estimate in estimates],
+                      [estimate.high - estimate.value for estimate in estimates]])
+    return 100 * np.clip(error, 0.0, None)
 
 
 def _has_estimate(table: ResultTable, env: str, column: Column) -> bool:
