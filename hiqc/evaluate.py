@@ -4,7 +4,8 @@ The episodes of all five evaluation tasks run together on a pool of environments
 every live episode gets its next `action_horizon` actions from one jitted policy call, and each env
 executes its chunk open-loop. When an episode ends its env starts the next pending episode, so a pool
 smaller than the number of episodes stays full. An episode's score is the env's `success` flag at its
-last step (the evaluation envs terminate on success).
+last step (the evaluation envs terminate on success). An agent may hold a plan across several calls
+(`Agent.goal_hold_calls`): `act` then receives what `hold_goals` last returned in place of the goal.
 
 Each episode is reset with its own seed and draws its policy noise from its own key (episode index,
 call index), so its result does not depend on the pool size, the number of worker processes, or which
@@ -48,11 +49,12 @@ def call_rows(live: int, capacity: int) -> int:
     return min(capacity, max(MIN_CALL_ROWS, 1 << (live - 1).bit_length()))
 
 
-def episode_actions(agent: Agent, params, observations, goals, keys):
-    """`agent.act` for each row with its own key: [n, action_horizon, action_dim]."""
+def per_episode(agent_fn, params, observations, goals, keys):
+    """An agent function (`act`, `hold_goals`) for each row with its own key; e.g. `act` gives
+    [n, action_horizon, action_dim]."""
 
     def one(observation, goal, key):
-        return agent.act(params, observation[None], goal[None], key)[0]
+        return agent_fn(params, observation[None], goal[None], key)[0]
 
     return jax.vmap(one)(observations, goals, keys)
 
@@ -83,7 +85,8 @@ class Evaluator:
         self.workers = workers
         self.env_count = min(envs or default_env_count(dataset_id, len(self.episode_tasks()), workers), len(self.episode_tasks()))
         self.pool: LocalEnvs | WorkerEnvs | None = None
-        self.policy = jax.jit(functools.partial(episode_actions, agent))
+        self.policy = jax.jit(functools.partial(per_episode, agent.act))
+        self.hold_goals = jax.jit(functools.partial(per_episode, agent.hold_goals))
         self.keys = jax.jit(episode_keys)
         self.policy_calls = 0
         # Wall-clock seconds in policy calls and in env resets and steps, over all evaluations.
@@ -112,14 +115,19 @@ class Evaluator:
     def __exit__(self, *exc):
         self.close()
 
-    def act(self, params, base_key, episodes, calls, observations, goals) -> np.ndarray:
-        """Actions of the live episodes from one policy call, padded to a compiled row count."""
+    def call(self, fn, params, base_key, episodes, calls, observations, goals) -> np.ndarray:
+        """A jitted `per_episode` function on the live episodes, padded to a compiled row count."""
         live = len(episodes)
         rows = np.arange(call_rows(live, self.env_count)) % live
         started = time.perf_counter()
         keys = self.keys(base_key, episodes[rows], calls[rows])
-        actions = np.asarray(self.policy(params, observations[rows], goals[rows], keys))[:live]
+        out = np.asarray(fn(params, observations[rows], goals[rows], keys))[:live]
         self.seconds["policy"] += time.perf_counter() - started
+        return out
+
+    def act(self, params, base_key, episodes, calls, observations, goals) -> np.ndarray:
+        """Actions of the live episodes from one policy call."""
+        actions = self.call(self.policy, params, base_key, episodes, calls, observations, goals)
         self.policy_calls += 1
         return actions
 
@@ -153,11 +161,23 @@ class Evaluator:
                 self.seconds["physics"] += time.perf_counter() - started
                 running[envs] = episodes
 
+        hold_calls = self.agent.goal_hold_calls
+        held = None  # per env: what `act` receives in place of the goal, for agents that hold a plan
+        hold_key = jax.random.split(base_key)[1]  # a key stream of its own, apart from act's
+
         start(np.arange(len(pool)))
         while (running >= 0).any():
             envs = np.nonzero(running >= 0)[0]
             episodes = running[envs]
-            actions = self.act(params, base_key, episodes, calls[episodes], observations[envs], goals[envs])
+            call_goals = goals[envs]
+            if hold_calls is not None:
+                due = calls[episodes] % hold_calls == 0  # a new episode's first call is always due
+                if due.any():
+                    fresh = self.call(self.hold_goals, params, hold_key, episodes, calls[episodes], observations[envs], call_goals)
+                    held = np.zeros((len(pool), fresh.shape[1]), np.float32) if held is None else held
+                    held[envs[due]] = fresh[due]
+                call_goals = held[envs]
+            actions = self.act(params, base_key, episodes, calls[episodes], observations[envs], call_goals)
             calls[episodes] += 1
             started = time.perf_counter()
             observations[envs], success[episodes], done = pool.step(envs, actions)

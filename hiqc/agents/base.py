@@ -77,6 +77,16 @@ class Agent(abc.ABC):
         """Whether random goals come from the narrowed start rows (DQC) rather than all valid rows."""
         return False
 
+    @property
+    def goal_hold_calls(self) -> int | None:
+        """When set, the evaluator calls `hold_goals` every this many `act` calls and passes what it
+        returned to `act` in place of the task goals (a plan held across several chunks)."""
+        return None
+
+    def hold_goals(self, params: Params, observations: jax.Array, goals: jax.Array, key: jax.Array) -> jax.Array:
+        """What `act` receives as its goals while they are held (see `goal_hold_calls`)."""
+        return goals
+
     # ----- shared helpers -----
     def init_params(self, key: jax.Array) -> Params:
         inputs = self.example_inputs()
