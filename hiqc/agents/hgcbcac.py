@@ -1,0 +1,22 @@
+"""HGCBCAC: HGCBC with a Gaussian low level over k-action chunks (spec §3.7, OPEN-23).
+
+π_L(a_{i:i+k} | s_i, subgoal) is a std-1 diagonal Gaussian over k·|A| numbers, start rows satisfy
+i + k <= e(i), and each query's k actions run open-loop before the high level is queried again.
+"""
+
+from hiqc.agents.checks import require_at_most, require_positive
+from hiqc.agents.hgcbc import HGCBC
+
+
+class HGCBCAC(HGCBC):
+    name = "hgcbcac"
+
+    @classmethod
+    def check_config(cls, config):
+        super().check_config(config)
+        require_positive(config, "chunk_size")
+        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
+
+    @property
+    def chunk_len(self):
+        return self.config["chunk_size"]

@@ -1,0 +1,146 @@
+"""HiQC: hierarchical implicit Q-chunking (spec §3.9, "Recommended complete specification").
+
+High level (`Hierarchical`): φ, V_H by c-step IVL (L1) and π_H by AWR toward the latent subgoal (L2).
+Low level over k-action chunks, goals encoded by φ under stop-gradient:
+
+- L3: V_L(s, z_v) is the `low_expectile` expectile of min_e Q̄_L(s, z_v, a_{i:i+k});
+- L4: Q_L,e(s, z_v, a_{i:i+k}) regresses on R_L + γ^n·m_L·V_L(s_{i+k}, z_v'), with the k-step window of
+  the same trajectory (n = k unless the goal is among the chunk's rows) and z_v' = φ([s_{i+k}; s_j])
+  re-encoded at the bootstrap state (OPEN-2);
+- L5: π_L(a_{i:i+k} | s, z_w) by advantage-weighted flow matching, A_L = min_e Q_L(s, z_w, a) - V_L(s, z_w)
+  at the c-step subgoal z_w = φ([s; s_w]).
+
+Acting: z = normalized mean of π_H, a chunk from π_L (10 Euler steps from sampled noise), k actions
+open-loop. The high level is re-queried before every chunk, or (`high_requery: subgoal`) held for the
+c // k whole chunks that fit in c steps, through the evaluator's held goals.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from hiqc.agents.checks import require_at_most, require_fraction, require_positive
+from hiqc.agents.chunking import ChunkPolicy
+from hiqc.agents.hierarchy import Hierarchical, window_returns
+from hiqc.nets import ValueHead, expectile_loss, value_ensemble
+
+
+class HiQC(Hierarchical):
+    name = "hiqc"
+    target_networks = ("high_value", "low_critic")
+
+    @classmethod
+    def check_config(cls, config):
+        super().check_config(config)
+        require_positive(config, "chunk_size", "flow_steps")
+        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
+        require_fraction(config, "low_expectile")
+
+    @property
+    def chunk_len(self) -> int:
+        return self.config["chunk_size"]
+
+    @property
+    def action_horizon(self):
+        return self.chunk_len
+
+    @property
+    def start_horizon(self):
+        return self.chunk_len
+
+    @property
+    def policy(self) -> ChunkPolicy:
+        c = self.config
+        return ChunkPolicy(c["policy"], self.hidden_dims, self.chunk_len * self.action_dim, c["flow_steps"])
+
+    @property
+    def raw_critic_goals(self) -> bool:
+        """Q_L and V_L on the raw goal state instead of its latent (OPEN-31's alternative)."""
+        return self.config["low_critic_goal"] == "raw"
+
+    def build_networks(self):
+        return {
+            **self.high_networks(),
+            "low_critic": value_ensemble(self.hidden_dims),
+            "low_value": ValueHead(self.hidden_dims),
+            "low_actor": self.policy.network(),
+        }
+
+    def example_inputs(self):
+        s, z = self.zeros(self.obs_dim), self.zeros(self.config["rep_dim"])
+        critic_goal = s if self.raw_critic_goals else z
+        return {
+            **self.high_example_inputs(),
+            "low_critic": (s, critic_goal, self.zeros(self.chunk_len * self.action_dim)),
+            "low_value": (s, critic_goal),
+            "low_actor": self.policy.example_inputs(s, z),
+        }
+
+    def sampler_config(self):
+        return self.hierarchical_sampler(chunk_size=self.chunk_len, clip_actions=True)
+
+    def critic_goals(self, frozen, observations, goals):
+        """The goal input of Q_L and V_L: sg φ([s; g]), or the raw goal state."""
+        return goals if self.raw_critic_goals else self.encode(frozen, observations, goals)
+
+    def low_window(self, batch):
+        """Goal rows and the k-step window (n, success, one-step reward) that Q_L and V_L learn from.
+
+        "value_mixture" (OPEN-4): the shared value goal j; success iff j is among the chunk's k rows.
+        "subgoal": the c-step subgoal w = min(i + c, e(i)), which lies at least k rows ahead (k <= c and
+        i + k <= e(i)), so a chunk never reaches it: n = k, no success, reward -1.
+        """
+        if self.config["low_value_goals"] == "subgoal":
+            ones = jnp.ones_like(batch["rewards"])
+            return batch["low_actor_goals"], self.chunk_len * ones, jnp.zeros_like(ones), -ones
+        return batch["value_goals"], batch["chunk_steps"], batch["chunk_successes"], batch["rewards"]
+
+    def loss(self, params, target_params, batch, key):
+        c = self.config
+        high_value_loss, high_value_metrics = self.high_value_loss(params, target_params, batch)
+        high_actor_loss, high_actor_metrics = self.high_actor_loss(params, batch)
+
+        s, s_k, chunks = batch["observations"], batch["chunk_observations"], batch["action_chunks"]
+        frozen = jax.lax.stop_gradient(params)
+        goals, steps, successes, rewards = self.low_window(batch)
+        z_v = self.critic_goals(frozen, s, goals)
+        z_v_next = self.critic_goals(frozen, s_k, goals)
+
+        # L3: V_L toward the target critics' min (GCIQL pattern).
+        q_target = self.nets["low_critic"].apply(target_params["low_critic"], s, z_v, chunks).min(0)
+        v = self.apply(params, "low_value", s, z_v)
+        low_value_loss = expectile_loss(q_target - v, c["low_expectile"]).mean()
+
+        # L4: k-step regression on the online V_L at s_{i+k} (no target for V_L).
+        returns, bootstrap = window_returns(steps, successes, rewards, c["discount"], c["window_reward"])
+        q_targets = returns + bootstrap * self.apply(frozen, "low_value", s_k, z_v_next)
+        q = self.apply(params, "low_critic", s, z_v, chunks)
+        low_critic_loss = jnp.square(q_targets - q).mean(1).sum()
+
+        # L5: advantage-weighted chunk policy toward the c-step subgoal.
+        s_w = batch["low_actor_goals"]
+        z_w = self.encode(frozen, s, s_w)
+        z_w_critic = s_w if self.raw_critic_goals else z_w
+        low_advantage = self.apply(frozen, "low_critic", s, z_w_critic, chunks).min(0) - self.apply(frozen, "low_value", s, z_w_critic)
+        errors = self.policy.errors(self.nets["low_actor"], params["low_actor"], key, s, z_w, chunks)
+        low_actor_loss = (self.awr(low_advantage, c["low_alpha"]) * errors).mean()
+
+        total = high_value_loss + high_actor_loss + low_value_loss + low_critic_loss + low_actor_loss
+        return total, {
+            **high_value_metrics, **high_actor_metrics,
+            "low_value_loss": low_value_loss, "low_critic_loss": low_critic_loss, "low_actor_loss": low_actor_loss,
+            "low_value_mean": v.mean(), "low_advantage": low_advantage.mean(),
+        }
+
+    @property
+    def goal_hold_calls(self):
+        return self.config["subgoal_steps"] // self.chunk_len if self.config["high_requery"] == "subgoal" else None
+
+    def hold_goals(self, params, observations, goals, key):
+        return self.subgoal(params, observations, goals)
+
+    def act(self, params, observations, goals, key):
+        """`goals` are the task goals, or the held latent subgoals under `high_requery: subgoal`."""
+        held = self.config["high_requery"] == "subgoal"
+        z = goals if held else self.subgoal(params, observations, goals)
+        chunks = self.policy.sample(self.nets["low_actor"], params["low_actor"], key, observations, z)
+        return chunks.reshape(observations.shape[0], self.chunk_len, self.action_dim)

@@ -1,0 +1,32 @@
+"""QC: Q-chunking in the DQC repository's formulation (spec §3.4).
+
+One chunk critic Q_e(s, g, a_{i:i+h}) over the same h actions the policy executes (h = h_a =
+`chunk_size`), trained by expectile-weighted BCE toward the h-step 0/1 target; everything else (the
+κ_b-quantile value backup, the goal-free flow policy, best-of-N acting) is `QChunking`'s.
+"""
+
+from hiqc.agents.checks import require_fraction, require_positive
+from hiqc.agents.chunking import QChunking, expectile_bce
+
+
+class QC(QChunking):
+    name = "qc"
+
+    @classmethod
+    def check_config(cls, config):
+        super().check_config(config)
+        require_positive(config, "chunk_size")
+        require_fraction(config, "critic_expectile")
+
+    @property
+    def critic_horizon(self):
+        return self.config["chunk_size"]
+
+    @property
+    def policy_horizon(self):
+        return self.config["chunk_size"]
+
+    def critic_loss(self, params, target_params, batch, td_targets):
+        logits = self.apply(params, "critic", batch["observations"], batch["value_goals"], batch["action_chunks"])
+        critic_loss = expectile_bce(logits, td_targets[None], self.config["critic_expectile"]).mean()
+        return critic_loss, {"critic_loss": critic_loss, "q_mean": logits.mean()}
