@@ -91,6 +91,18 @@ def by_domain(pointmaze, antmaze, humanoidmaze, cube, scene, puzzle) -> dict[str
 
 HIGH_LEVEL = {"subgoal_steps": 25, "rep_dim": 10, "high_alpha": 3.0, "awr_form": "multiply", "goal_rep_input": "state_goal"}
 
+# QC and DQC [P baseline tables; DQC repo]: γ = 0.999 and, per OPEN-25's AUDIT decision, uniform
+# future value goals (geometric is `value_geom_sample: true`); best-of-N acting over flow samples.
+Q_CHUNKING = {"discount": 0.999, "value_geom_sample": False, "backup_quantile": 0.9, "q_agg": "mean", "best_of_n": 32, "flow_steps": 10}
+BACKUP_QUANTILE = by_domain(0.9, 0.9, 0.5, 0.93, 0.9, 0.7)
+Q_AGG = by_domain("mean", "mean", "mean", "min", "mean", "mean")  # OPEN-26: mean where DQC's script is silent
+
+# HiQC's high level, shared by HGCBC/HGCBCAC under reading B [P HiQC tables].
+HIERARCHY = {**HIGH_LEVEL, "high_expectile": 0.5, "window_reward": "discounted_sum"}
+HIQC_SUBGOAL_STEPS = by_domain(25, 25, 100, 10, 10, 10)
+HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
+HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
+
 METHODS: dict[str, Method] = {
     "gcbc": Method("gcbc:GCBC", {}, {}),
     "crl": Method(
@@ -108,6 +120,50 @@ METHODS: dict[str, Method] = {
         "hiql:HIQL",
         {**HIGH_LEVEL, "expectile": 0.7, "low_alpha": 3.0},
         per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
+    ),
+    "qc": Method(
+        "qc:QC",
+        # h = h_a = chunk_size; the critic's own κ_d stays at the DQC repo's default 0.5 (plain BCE / 2).
+        {**Q_CHUNKING, "chunk_size": 5, "critic_expectile": 0.5},
+        per_domain(backup_quantile=BACKUP_QUANTILE, q_agg=Q_AGG),
+    ),
+    "dqc": Method(
+        "dqc:DQC",
+        {**Q_CHUNKING, "critic_horizon": 25, "policy_horizon": 5, "distill_expectile": 0.5},
+        per_domain(
+            policy_horizon=by_domain(5, 5, 1, 5, 5, 5),
+            backup_quantile=BACKUP_QUANTILE,
+            distill_expectile=by_domain(0.5, 0.5, 0.8, 0.8, 0.5, 0.5),
+            q_agg=Q_AGG,
+        ),
+    ),
+    "hgcbc": Method(
+        "hgcbc:HGCBC",
+        {**HIERARCHY, "hierarchy_reading": "B"},
+        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
+    ),
+    "hgcbcac": Method(
+        "hgcbcac:HGCBCAC",
+        {**HIERARCHY, "hierarchy_reading": "B", "chunk_size": 5},
+        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
+    ),
+    "hiqc": Method(
+        "hiqc:HiQC",
+        {
+            **HIERARCHY, "chunk_size": 5, "low_expectile": 0.5, "low_alpha": 3.0, "policy": "flow", "flow_steps": 10,
+            "high_requery": "chunk", "low_value_goals": "value_mixture", "low_critic_goal": "latent",
+        },
+        per_domain(
+            subgoal_steps=HIQC_SUBGOAL_STEPS,
+            chunk_size=HIQC_CHUNK_SIZE,
+            # OPEN-11 (AUDIT): both expectiles default to the paper's τ; high_expectile=0.7 is HIQL's reading.
+            high_expectile=HIQC_EXPECTILE,
+            low_expectile=HIQC_EXPECTILE,
+            # Scene's stabilization applies to every module (one optimizer, OPEN-16).
+            lr={"scene": 1e-6},
+            target_rate={"scene": 1e-5},
+            low_alpha={"scene": 1.0},
+        ),
     ),
 }
 
