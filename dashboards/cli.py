@@ -53,9 +53,9 @@ def run_report(args: argparse.Namespace) -> int:
     out_dir = args.out or Path("reports") / _safe_name(args.experiment)
     report = generate_report(args.experiment, out_dir, tracking_uri=args.tracking_uri, step=args.step,
                              sweep=args.sweep)
-    main, variants = report.main, len(report.table.columns) - len(report.main.columns)
-    print(f"wrote {report.html_path} and the tables in {report.out_dir} ({len(main.envs)} tasks x "
-          f"{len(main.columns)} methods" + (f", {variants} variants" if variants else "")
+    main_table, n_variants = report.main, len(report.table.columns) - len(report.main.columns)
+    print(f"wrote {report.html_path} and the tables in {report.out_dir} ({len(main_table.envs)} tasks x "
+          f"{len(main_table.columns)} methods" + (f", {n_variants} variants" if n_variants else "")
           + f"; figures: {', '.join(report.figures) or 'none'})")
     print(status_text(report.table))
     return 0

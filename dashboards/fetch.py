@@ -68,7 +68,8 @@ class SweepRuns:
     sweep_filter: str | None
     runs: tuple[TrialRun, ...]
     untagged_run_ids: tuple[str, ...]  # runs without the hiqc.method/env/seed tags: counted, not used
-    specs: dict[str, str | None]  # sweep name -> its spec.yaml (None when no run logged one)
+    specs: dict[str, str]  # sweep name -> its spec.yaml, as logged by one of its runs
+    spec_problems: dict[str, str] = field(default_factory=dict)  # sweep name -> why its spec could not be read
 
 
 def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
@@ -95,7 +96,7 @@ def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | No
             fail(f"no hiqc runs in {where} at {uri}")
         _check_one_run_per_trial(trials)
         trials = _with_histories(client, trials)
-        specs = _load_specs(client, trials)
+        specs, spec_problems = _load_specs(client, trials)
     except (MlflowException, SQLAlchemyError) as err:
         fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
     return SweepRuns(
@@ -106,6 +107,7 @@ def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | No
         runs=tuple(trials),
         untagged_run_ids=tuple(untagged),
         specs=specs,
+        spec_problems=spec_problems,
     )
 
 
@@ -224,22 +226,27 @@ def _with_histories(client, trials: list[TrialRun]) -> list[TrialRun]:
     return [replace(trial, histories=histories.get(trial.run_id, {})) for trial in trials]
 
 
-def _load_specs(client, trials: list[TrialRun]) -> dict[str, str | None]:
-    """One spec per sweep: every trial of a sweep logs the same spec.yaml."""
+def _load_specs(client, trials: list[TrialRun]) -> tuple[dict[str, str], dict[str, str]]:
+    """One spec per sweep (every trial of a sweep logs the same spec.yaml), and why any could not be read.
+
+    A missing spec does not stop the report: it is provenance, shown as missing. With a server that
+    proxies artifacts (`mlflow-artifacts:` URIs), the spec is readable only through that server.
+    """
     from mlflow.exceptions import MlflowException
 
     first_run_of_sweep: dict[str, TrialRun] = {}
     for trial in trials:
         first_run_of_sweep.setdefault(trial.sweep, trial)
-    specs: dict[str, str | None] = {}
+    specs, problems = {}, {}
     with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, _artifact_progress_bar_off():
         for sweep_name, trial in sorted(first_run_of_sweep.items()):
             try:
                 local = client.download_artifacts(trial.run_id, SPEC_ARTIFACT, tmp)
                 specs[sweep_name] = Path(local).read_text(encoding="utf-8")
-            except (MlflowException, OSError):
-                specs[sweep_name] = None  # shown as "not logged" in the provenance
-    return specs
+            except (MlflowException, OSError) as err:
+                problems[sweep_name] = f"{SPEC_ARTIFACT} of run {trial.run_id} could not be read: " \
+                                       f"{_first_sentence(str(err))}"
+    return specs, problems
 
 
 @contextmanager

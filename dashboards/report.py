@@ -309,10 +309,12 @@ def _provenance_html(sweep: SweepRuns, table: ResultTable) -> str:
         f'<p class="note">{html.escape(seed_count_text(table).capitalize())}; the seeds each method used are '
         f"listed under Runs.</p>",
     ]
-    for sweep_name, spec in sorted(sweep.specs.items()):
+    for sweep_name in sorted({*sweep.specs, *sweep.spec_problems}):
         parts.append(f"<h3>Sweep spec: {html.escape(sweep_name or '(untagged sweep)')}</h3>")
-        parts.append(f"<pre>{html.escape(spec)}</pre>" if spec is not None
-                     else '<p class="note">No run of this sweep logged spec.yaml.</p>')
+        if sweep_name in sweep.specs:
+            parts.append(f"<pre>{html.escape(sweep.specs[sweep_name])}</pre>")
+        else:
+            parts.append(f'<p class="note">{html.escape(sweep.spec_problems[sweep_name])}</p>')
     return "\n".join(parts)
 
 

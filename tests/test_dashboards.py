@@ -56,7 +56,7 @@ def run_score(score: float) -> float:
 
 
 def log_trial(client, experiment_id, method, env, seed, scores_by_step, *, status="FINISHED", variant="default",
-              axes=None, failure=None, sweep="unit-sweep"):
+              axes=None, failure=None, sweep="unit-sweep", log_spec=True):
     """One run with exactly the tags, params, metrics and artifacts of docs/tracking.md."""
     overrides = {} if variant == "default" else dict([variant.split("=")])
     overrides_json = json.dumps(overrides, sort_keys=True)
@@ -85,7 +85,8 @@ def log_trial(client, experiment_id, method, env, seed, scores_by_step, *, statu
         metrics += [Metric("train/value_loss", 1.0 / step, 0, step), Metric("perf/steps_per_second", 900.0, 0, step)]
     client.log_batch(run_id, metrics=metrics, params=[Param(key, str(value)) for key, value in config.items()])
     client.log_text(run_id, json.dumps({"method": method}), "config.json")
-    client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", "spec.yaml")
+    if log_spec:
+        client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", "spec.yaml")
     if status != "RUNNING":
         client.set_terminated(run_id, status=status)
     return run_id
@@ -132,7 +133,7 @@ def store(tmp_path_factory):
 
     duplicated = client.create_experiment("duplicated", artifact_location=(root / "a4").as_uri())
     for sweep in ("first", "second"):
-        log_trial(client, duplicated, "gcbc", ANTMAZE, 0, {FINAL_STEP: 0.5}, sweep=sweep)
+        log_trial(client, duplicated, "gcbc", ANTMAZE, 0, {FINAL_STEP: 0.5}, sweep=sweep, log_spec=sweep == "first")
     return uri
 
 
@@ -311,6 +312,8 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys
 def test_one_sweep_of_a_shared_experiment_can_be_picked(store):
     sweep = load_sweep("duplicated", store, sweep="second")
     assert [run.sweep for run in sweep.runs] == ["second"]
+    assert sweep.specs == {} and "spec.yaml of run" in sweep.spec_problems["second"]
+    assert load_sweep("duplicated", store, sweep="first").specs["first"].startswith("name: first")
 
 
 def test_final_step_must_be_the_runs_last_step():
