@@ -12,12 +12,15 @@ import argparse
 import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from dashboards.aggregate import Column, StepSelection
 from hiqc.errors import HiqcError, fail
 
+if TYPE_CHECKING:  # the aggregation pulls in scipy: imported only when a command runs
+    from dashboards.aggregate import StepSelection
 
-def parse_step(text: str) -> StepSelection:
+
+def parse_step(text: str) -> "StepSelection":
     """`final`, `best` or a non-negative step number."""
     if text in ("final", "best"):
         return text
@@ -62,7 +65,7 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from dashboards.aggregate import build_table
+    from dashboards.aggregate import Column, build_table
     from dashboards.compare import compare_columns, format_comparison
     from dashboards.fetch import load_sweep
 
