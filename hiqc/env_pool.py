@@ -41,22 +41,24 @@ class LocalEnvs:
             goals.append(info["goal"])
         return np.asarray(observations, np.float32), np.asarray(goals, np.float32)
 
-    def step(self, slots: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, slots: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
         """Execute `actions[i]` ([horizon, action_dim]) in slot `slots[i]`, stopping at the episode's end.
 
-        Returns the observations after the chunk, the env's `success` flag at its last step, and whether
-        the episode ended (terminated on success or truncated at the time limit).
+        Returns the observations after the chunk, the env's `success` flag at its last step, whether
+        the episode ended (terminated on success or truncated at the time limit), and the steps taken.
         """
-        observations, successes, done = [], np.zeros(len(slots), bool), np.zeros(len(slots), bool)
+        n = len(slots)
+        observations, successes, done, steps = [], np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int32)
         for i, (slot, chunk) in enumerate(zip(slots, actions)):
             for action in chunk:
                 ob, _, terminated, truncated, info = self.envs[slot].step(action)
+                steps[i] += 1
                 successes[i] = bool(info["success"])
                 done[i] = terminated or truncated
                 if done[i]:
                     break
             observations.append(ob)
-        return np.asarray(observations, np.float32), successes, done
+        return np.asarray(observations, np.float32), successes, done, steps
 
     def close(self) -> None:
         for env in self.envs:

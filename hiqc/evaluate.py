@@ -89,8 +89,12 @@ class Evaluator:
         self.hold_goals = jax.jit(functools.partial(per_episode, agent.hold_goals))
         self.keys = jax.jit(episode_keys)
         self.policy_calls = 0
-        # Wall-clock seconds in policy calls and in env resets and steps, over all evaluations.
+        # Over all evaluations: env steps, and wall-clock seconds in policy calls and in env resets and steps.
+        self.env_steps = 0
         self.seconds = {"policy": 0.0, "physics": 0.0}
+        # Of the last evaluation, per episode (tasks in order): env steps taken and final success flag.
+        self.episode_lengths = np.zeros(0, np.int32)
+        self.episode_successes = np.zeros(0, np.float32)
 
     def episode_tasks(self) -> np.ndarray:
         return np.repeat(np.asarray(self.tasks), self.episodes_per_task)
@@ -147,6 +151,7 @@ class Evaluator:
         goals = np.zeros_like(observations)
         calls = np.zeros(n, np.int32)
         success = np.zeros(n, np.float32)
+        lengths = np.zeros(n, np.int32)
         next_episode = 0
 
         def start(envs):
@@ -180,10 +185,13 @@ class Evaluator:
             actions = self.act(params, base_key, episodes, calls[episodes], observations[envs], call_goals)
             calls[episodes] += 1
             started = time.perf_counter()
-            observations[envs], success[episodes], done = pool.step(envs, actions)
+            observations[envs], success[episodes], done, steps = pool.step(envs, actions)
             self.seconds["physics"] += time.perf_counter() - started
+            lengths[episodes] += steps
             running[envs[done]] = -1
             start(envs[done])
+        self.env_steps += int(lengths.sum())
+        self.episode_lengths, self.episode_successes = lengths, success
         results = {f"task{task}": float(success[tasks == task].mean()) for task in self.tasks}
         results["overall"] = float(np.mean([results[f"task{task}"] for task in self.tasks]))
         return results
