@@ -35,10 +35,20 @@ class LocalEnvs:
     def reset(self, slots: np.ndarray, seeds: np.ndarray, tasks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Start an episode of task `tasks[i]`, reset with `seeds[i]`, in each slot; (observations, goals)."""
         observations, goals = [], []
-        for slot, seed, task in zip(slots, seeds, tasks):
-            ob, info = self.envs[slot].reset(seed=int(seed), options={"task_id": int(task), "render_goal": False})
-            observations.append(ob)
-            goals.append(info["goal"])
+        # OGBench's maze envs draw the start noise from numpy's global generator, and their settling
+        # steps sample the action space's own generator: seed both (restoring the global one after), so
+        # an episode depends only on its seed and not on what ran before it in this process.
+        global_state = np.random.get_state()
+        try:
+            for slot, seed, task in zip(slots, seeds, tasks):
+                env = self.envs[slot]
+                np.random.seed(int(seed) % 2**32)
+                env.action_space.seed(int(seed))
+                ob, info = env.reset(seed=int(seed), options={"task_id": int(task), "render_goal": False})
+                observations.append(ob)
+                goals.append(info["goal"])
+        finally:
+            np.random.set_state(global_state)
         return np.asarray(observations, np.float32), np.asarray(goals, np.float32)
 
     def step(self, slots: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
