@@ -325,12 +325,12 @@ def train_seeds(
                       + (f" for each of {len(group)} seeds)" if vmapped else ")"), flush=True)
             if len(healthy) < len(group):
                 group = [group[i] for i in healthy]
+                if not group:
+                    return False
                 if vmapped:
                     state = jax.tree_util.tree_map(lambda leaf: leaf[np.asarray(healthy)], state)
                     if len(group) == 1:
                         state = seed_state(state, 0)
-                if not group:
-                    return False
             for index, run in enumerate(group):
                 run_state = seed_state(state, index) if len(group) > 1 else state
                 if step % config["eval_every"] == 0 or step == total:
