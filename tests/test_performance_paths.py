@@ -1,0 +1,195 @@
+"""The fast paths compute what the simple ones compute: fused multi-step updates == one step per call,
+S vmapped seeds == each seed alone (also through `train_seeds`, with resume), the batched and
+multi-process evaluation == one episode at a time, and the benchmarks' host-side baseline sampler
+yields the batches the device sampler yields."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hiqc.data import to_device
+from hiqc.data.sampler import sample_batch
+from hiqc.evaluate import Evaluator, per_episode
+from hiqc.registry import METHODS, resolve
+from hiqc.train import (Callbacks, enable_compilation_cache, gradient_step, init_state, init_states, make_agent,
+                        make_update, seed_state, train, train_seeds)
+
+from conftest import POINTMAZE, TINY
+
+# bench/ is not an installed package; its baseline sampler is imported from the repository root.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench import host_sampler  # noqa: E402
+
+
+def tiny_agent(method, **overrides):
+    config = resolve(method, POINTMAZE, {**TINY, "hidden_dims": [32, 32], "batch_size": 32, **overrides})
+    return make_agent(config, 2, 2)
+
+
+def assert_trees_close(a, b, rtol=1e-4, atol=1e-5):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_host_sampler_yields_the_device_samplers_batch(method, pointmaze_arrays):
+    agent = tiny_agent(method)
+    data = to_device(pointmaze_arrays[0], agent.start_horizon, agent.narrow_goal_rows)
+    device = sample_batch(jax.random.PRNGKey(0), data, agent.sampler_config())
+    host = host_sampler.sample_batch(np.random.default_rng(0), host_sampler.host_dataset(data), agent.sampler_config())
+    assert sorted(host) == sorted(device)
+    for key in device:
+        assert host[key].shape == device[key].shape, key
+        assert host[key].dtype == device[key].dtype, key
+
+
+@pytest.mark.parametrize("method", ["gcbc", "hiql"])
+def test_fused_update_equals_one_step_per_call_on_the_same_batches(method, pointmaze_arrays):
+    agent = tiny_agent(method)
+    data = to_device(pointmaze_arrays[0], agent.start_horizon, agent.narrow_goal_rows)
+    fused, fused_metrics = make_update(agent, 4)(init_state(agent, 0), data)
+
+    # The per-call path of the benchmarks: a jitted step taking the batch as an argument.
+    @jax.jit
+    def per_call(state, batch, key_loss, rng):
+        return gradient_step(agent, state, batch, key_loss, rng)
+
+    state, losses = init_state(agent, 0), []
+    for _ in range(4):
+        rng, key_batch, key_loss = jax.random.split(state.rng, 3)
+        state, metrics = per_call(state, sample_batch(key_batch, data, agent.sampler_config()), key_loss, rng)
+        losses.append(metrics["total_loss"])
+    assert_trees_close(fused.params, state.params)
+    np.testing.assert_allclose(fused_metrics["total_loss"], np.mean(losses), rtol=1e-5)
+
+
+# vmap is generic over the step; these three cover a plain actor, ensembles with targets, and the
+# hierarchy with chunked flow policies (the compile of every method's vmapped step takes minutes here).
+@pytest.mark.parametrize("method", ["gcbc", "hiql", "hiqc"])
+def test_vmapped_seeds_equal_each_seed_alone(method, pointmaze_arrays):
+    agent = tiny_agent(method)
+    data = to_device(pointmaze_arrays[0], agent.start_horizon, agent.narrow_goal_rows)
+    seeds = [3, 8]
+    stacked, stacked_metrics = make_update(agent, 3, vmap_seeds=True)(init_states(agent, seeds), data)
+    alone = make_update(agent, 3)
+    for index, seed in enumerate(seeds):
+        state, metrics = alone(init_state(agent, seed), data)
+        assert_trees_close(seed_state(stacked, index), state)
+        assert_trees_close({k: v[index] for k, v in stacked_metrics.items()}, metrics)
+
+
+def run_config(**overrides):
+    return resolve("hiql", POINTMAZE, {**TINY, "hidden_dims": [32, 32], "batch_size": 64, "log_every": 20,
+                                       "eval_every": 40, "checkpoint_every": 20, "eval_episodes": 1, "steps": 80,
+                                       **overrides})
+
+
+def history(run_dir, kind="train"):
+    lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return {line["step"]: line for line in lines if line["kind"] == kind}
+
+
+def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arrays):
+    config = run_config()
+    seeds = [0, 1]
+    results = train_seeds(config, seeds, [tmp_path / f"group{s}" for s in seeds], progress=False, arrays=pointmaze_arrays)
+    for seed, result in zip(seeds, results):
+        alone = train({**config, "seed": seed}, tmp_path / f"alone{seed}", progress=False, arrays=pointmaze_arrays)
+        assert result == alone
+        group, single = history(tmp_path / f"group{seed}"), history(tmp_path / f"alone{seed}")
+        assert sorted(group) == sorted(single) == [20, 40, 60, 80]
+        for step in group:
+            np.testing.assert_allclose(group[step]["train/total_loss"], single[step]["train/total_loss"], rtol=1e-4)
+            np.testing.assert_allclose(group[step]["val/total_loss"], single[step]["val/total_loss"], rtol=1e-4)
+        assert sorted(history(tmp_path / f"group{seed}", "eval")) == [40, 80]
+        assert json.loads((tmp_path / f"group{seed}" / "config.json").read_text())["seed"] == seed
+        assert (tmp_path / f"group{seed}" / "checkpoint" / "checkpoint.msgpack").exists()
+
+
+def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, pointmaze_arrays):
+    config = run_config()
+    straight = train_seeds(config, [0, 1], [tmp_path / "s0", tmp_path / "s1"], progress=False, arrays=pointmaze_arrays)
+
+    def stop_after(calls):
+        count = {"n": 0}
+
+        def on_metrics(step, metrics):
+            count["n"] += 1
+
+        return Callbacks(on_metrics=on_metrics, should_stop=lambda: count["n"] >= calls)
+
+    # Seed 0 stops at step 40 and seed 1 at step 20, as if a crash came between their checkpoints.
+    train({**config, "seed": 0}, tmp_path / "r0", stop_after(2), progress=False, arrays=pointmaze_arrays)
+    train({**config, "seed": 1}, tmp_path / "r1", stop_after(1), progress=False, arrays=pointmaze_arrays)
+    resumed = train_seeds(config, [0, 1], [tmp_path / "r0", tmp_path / "r1"], progress=False, arrays=pointmaze_arrays)
+    assert resumed == straight
+    for seed in (0, 1):
+        a, b = history(tmp_path / f"s{seed}"), history(tmp_path / f"r{seed}")
+        assert sorted(a) == sorted(b) == [20, 40, 60, 80]
+        np.testing.assert_allclose([a[s]["train/total_loss"] for s in a], [b[s]["train/total_loss"] for s in a], rtol=1e-4)
+
+
+def test_a_diverged_seed_is_named(tmp_path, pointmaze_arrays):
+    from hiqc.train import TrainingDiverged
+
+    config = run_config(lr=1e30, steps=40, eval_every=40)
+    with pytest.raises(TrainingDiverged, match="seed 0: loss became non-finite"):
+        train_seeds(config, [0, 1], [tmp_path / "a", tmp_path / "b"], progress=False, arrays=pointmaze_arrays)
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_per_episode_policy_rows_equal_single_rows(method):
+    agent = tiny_agent(method)
+    params = init_state(agent, 0).params
+    observations = jax.random.normal(jax.random.PRNGKey(1), (3, 2))
+    goals = jax.random.normal(jax.random.PRNGKey(2), (3, 2))
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    batched = jax.jit(lambda *a: per_episode(agent.act, params, *a))(observations, goals, keys)
+    for i in range(3):
+        single = jax.jit(agent.act)(params, observations[i : i + 1], goals[i : i + 1], keys[i])
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single[0]), rtol=1e-5, atol=1e-5)
+
+
+def noisy_policy_towards_goal(params, observations, goals, keys):
+    """A stochastic policy that solves some pointmaze tasks, drawing its noise from each row's key."""
+    noise = jax.vmap(lambda key: jax.random.normal(key, (2,)))(keys)
+    return jnp.clip(goals - observations + 0.5 * noise, -1.0, 1.0)[:, None, :]
+
+
+def evaluation(params, **options):
+    agent = tiny_agent("gcbc")
+    with Evaluator(agent, POINTMAZE, episodes_per_task=2, seed=7, **options) as evaluator:
+        evaluator.policy = jax.jit(noisy_policy_towards_goal)
+        results = evaluator.evaluate(params, step=3)
+        return results, evaluator.episode_lengths, evaluator.policy_calls
+
+
+def test_batched_and_worker_evaluation_equal_one_episode_at_a_time():
+    params = init_state(tiny_agent("gcbc"), 0).params
+    batched, batched_lengths, batched_calls = evaluation(params)
+    sequential, sequential_lengths, sequential_calls = evaluation(params, envs=1)
+    workers, workers_lengths, _ = evaluation(params, envs=4, workers=2)
+    assert 0.0 < batched["overall"] < 1.0  # some episodes end early, so the pool is refilled and reordered
+    assert batched == sequential == workers
+    np.testing.assert_array_equal(batched_lengths, sequential_lengths)
+    np.testing.assert_array_equal(batched_lengths, workers_lengths)
+    assert batched_calls == batched_lengths.max() and sequential_calls == batched_lengths.sum()
+
+
+def test_compilation_cache_directory_and_switch(tmp_path, monkeypatch):
+    previous = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.setenv("HIQC_COMPILATION_CACHE", "off")
+        assert enable_compilation_cache() is None and jax.config.jax_compilation_cache_dir is None
+        monkeypatch.setenv("HIQC_COMPILATION_CACHE", str(tmp_path / "cache"))
+        assert enable_compilation_cache() == tmp_path / "cache"
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache")
+        assert enable_compilation_cache() == tmp_path / "cache"  # a configured directory is kept
+    finally:
+        jax.config.update("jax_compilation_cache_dir", previous)
