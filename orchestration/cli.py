@@ -1,0 +1,116 @@
+"""`hiqc sweep ...`: validate, run, submit, inspect and continue sweeps.
+
+Plugged into the `hiqc` command through the `hiqc.commands` entry point. Bad input (a malformed spec,
+a wrong address) is one line on stderr and exit status 2, raised before Ray or MLflow is started.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hiqc.errors import fail
+
+from orchestration.spec import DEFAULT_STORAGE, tracking_uri_problem
+
+
+def checked_tracking_uri(uri: str | None) -> str | None:
+    if uri is not None:
+        problem = tracking_uri_problem(uri)
+        if problem:
+            fail(f"--tracking-uri: {problem}")  # the URI itself is not repeated: it may hold credentials
+    return uri
+
+
+def cmd_validate(args) -> int:
+    from orchestration.driver import print_trial_table
+    from orchestration.spec import load_spec
+
+    print_trial_table(load_spec(args.spec))
+    return 0
+
+
+def cmd_run(args) -> int:
+    from orchestration import cluster
+    from orchestration.driver import run_sweep
+    from orchestration.spec import load_spec
+
+    tracking_uri = checked_tracking_uri(args.tracking_uri)
+    address = cluster.check_ray_address(args.address, "--address") if args.address else None
+    return run_sweep(load_spec(args.spec), "run", address, tracking_uri)
+
+
+def cmd_continue(args) -> int:
+    from orchestration import cluster
+    from orchestration.driver import load_sweep, run_sweep
+
+    tracking_uri = checked_tracking_uri(args.tracking_uri)
+    address = cluster.check_ray_address(args.address, "--address") if args.address else None
+    return run_sweep(load_sweep(args.name, Path(args.storage)), args.mode, address, tracking_uri)
+
+
+def cmd_submit(args) -> int:
+    from orchestration import cluster
+    from orchestration.job import submit_sweep
+    from orchestration.spec import load_spec
+
+    tracking_uri = checked_tracking_uri(args.tracking_uri)
+    address = cluster.check_dashboard_address(args.address)
+    return submit_sweep(load_spec(args.spec), address, tracking_uri)
+
+
+def cmd_status(args) -> int:
+    from orchestration.driver import load_sweep, show_status
+
+    return show_status(load_sweep(args.name, Path(args.storage)), checked_tracking_uri(args.tracking_uri))
+
+
+def add_subcommands(subparsers) -> None:
+    sweep = subparsers.add_parser("sweep", help="YAML sweep specs run as Ray Tune trials, tracked in MLflow")
+    commands = sweep.add_subparsers(dest="sweep_command", required=True)
+
+    def tracking_option(parser):
+        parser.add_argument("--tracking-uri", dest="tracking_uri", default=None,
+                            help="an MLflow tracking server http(s)://HOST:PORT (default: the spec's, else a server "
+                                 "started for the sweep over an SQLite file in its directory)")
+
+    def storage_option(parser):
+        parser.add_argument("--storage", default=DEFAULT_STORAGE,
+                            help=f"the directory holding the sweep's directory, as the spec's `storage` (default {DEFAULT_STORAGE})")
+
+    def address_option(parser):
+        parser.add_argument("--address", default=None,
+                            help="an existing Ray cluster HOST:6379 (default: $RAY_ADDRESS, else a local Ray started for the sweep)")
+
+    validate = commands.add_parser("validate", help="check a spec and list its trials, starting nothing")
+    validate.add_argument("spec")
+    validate.set_defaults(func=cmd_validate)
+
+    run = commands.add_parser("run", help="run a sweep's trials with Ray Tune and track them in MLflow")
+    run.add_argument("spec")
+    address_option(run)
+    tracking_option(run)
+    run.set_defaults(func=cmd_run)
+
+    submit = commands.add_parser("submit", help="submit a sweep to a Ray cluster as a Ray Job and print the job id")
+    submit.add_argument("spec")
+    submit.add_argument("--address", required=True, help="the cluster's dashboard, http://HEAD:8265")
+    tracking_option(submit)
+    submit.set_defaults(func=cmd_submit)
+
+    status = commands.add_parser("status", help="show a sweep's trials by state (and its job, if submitted)")
+    status.add_argument("name")
+    storage_option(status)
+    tracking_option(status)
+    status.set_defaults(func=cmd_status)
+
+    for mode, help_text in (
+        ("resume", "continue an interrupted sweep: only its unfinished trials run, from their last checkpoints"),
+        ("rerun-failed", "continue a sweep and run its errored trials again, from their last checkpoints"),
+    ):
+        parser = commands.add_parser(mode, help=help_text)
+        parser.add_argument("name")
+        storage_option(parser)
+        address_option(parser)
+        tracking_option(parser)
+        parser.set_defaults(func=cmd_continue, mode=mode)
+

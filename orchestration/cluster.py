@@ -1,0 +1,166 @@
+"""The running parts a sweep talks to: Ray (a local instance or an existing cluster), the embedded MLflow
+tracking server, and Ray Jobs for submitted sweeps.
+
+Everything started here listens on 127.0.0.1 only. Ray's token authentication (on by default in Ray
+2.61; `RAY_AUTH_MODE=token`) takes its token from `RAY_AUTH_TOKEN`, `RAY_AUTH_TOKEN_PATH` or
+~/.ray/auth_token: this module never reads, prints or forwards it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from hiqc.errors import fail
+
+LOOPBACK = "127.0.0.1"
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+MLFLOW_START_TIMEOUT_S = 180.0
+MLFLOW_STOP_TIMEOUT_S = 30.0
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def check_ray_address(address: str, option: str) -> str:
+    """A Ray cluster address for `ray.init` (HOST:PORT of the GCS, or ray://HOST:PORT), not a dashboard URL."""
+    if urlsplit(address).scheme in ("http", "https"):
+        fail(f"{option}: {address!r} is a dashboard (Jobs) address; `hiqc sweep run` takes the cluster address "
+             f"HOST:6379 (or ray://HOST:10001), and `hiqc sweep submit --address http://HOST:8265` submits a job")
+    return address
+
+
+def check_dashboard_address(address: str) -> str:
+    if urlsplit(address).scheme not in ("http", "https") or not urlsplit(address).hostname:
+        fail(f"--address: {address!r} is not a Ray dashboard address; expected http://HOST:8265")
+    return address
+
+
+def first_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return lines[0] if lines else type(err).__name__
+
+
+@contextlib.contextmanager
+def ray_connection(address: str | None) -> Iterator[str]:
+    """Connected to the cluster at `address` (or $RAY_ADDRESS), or to a new local Ray instance;
+    yields a line saying which. A refused connection (a wrong token, say) is a one-line error."""
+    import ray
+
+    target = address or os.environ.get("RAY_ADDRESS")
+    try:
+        if target:
+            ray.init(address=target)
+            where = f"Ray cluster at {target}"
+        else:
+            # "local": a new instance even when a `ray start` cluster runs on this machine.
+            context = ray.init(address="local", dashboard_host=LOOPBACK)
+            where = "a local Ray instance" + (f" (dashboard http://{context.dashboard_url})" if context.dashboard_url else "")
+    except (ConnectionError, ray.exceptions.AuthenticationError, RuntimeError) as err:
+        fail(f"cannot connect to the Ray cluster at {target}: {first_line(err)}")
+    try:
+        yield where
+    finally:
+        ray.shutdown()
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind((LOOPBACK, 0))
+        return sock.getsockname()[1]
+
+
+def die_with_parent() -> None:
+    """In the server's process, before exec: its own session (a Ctrl-C to the sweep reaches the driver,
+    which still needs the server to record the runs as KILLED), and SIGTERM when the driver dies, so a
+    killed driver leaves no server behind."""
+    os.setsid()
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class MlflowServer:
+    """An MLflow tracking server over an SQLite file: the one writer to it, which every trial process
+    talks to over HTTP."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+        self.database = directory / "mlflow.db"
+        self.artifacts = directory / "artifacts"
+        self.port = free_port()
+        self.url = f"http://{LOOPBACK}:{self.port}"
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        """Start the server without waiting for it (see `wait_until_ready`)."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        log = (self.directory / "server.log").open("ab")
+        command = [
+            sys.executable, "-m", "mlflow", "server",
+            "--backend-store-uri", f"sqlite:///{self.database}",
+            "--artifacts-destination", str(self.artifacts),
+            "--host", LOOPBACK, "--port", str(self.port),
+            # SQLite takes one writer.
+            "--workers", "1",
+        ]
+        # The server's background job runner serves MLflow's GenAI features, which a sweep does not use.
+        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+        self.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                        env=env, preexec_fn=die_with_parent)
+        log.close()
+
+    def wait_until_ready(self) -> None:
+        deadline = time.monotonic() + MLFLOW_START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                fail(f"the MLflow server exited with status {self.process.returncode}; see {self.directory / 'server.log'}")
+            if server_answers(self.url):
+                return
+            time.sleep(0.5)
+        self.stop()
+        fail(f"the MLflow server did not answer within {MLFLOW_START_TIMEOUT_S:.0f} s; see {self.directory / 'server.log'}")
+
+    def stop(self) -> None:
+        if self.process is None or self.process.poll() is not None:
+            return
+        # The server's process group (its own session) holds it and its uvicorn worker.
+        os.killpg(self.process.pid, signal.SIGTERM)
+        try:
+            self.process.wait(MLFLOW_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+
+
+def server_answers(url: str) -> bool:
+    """Whether an MLflow server answers its health check at `url`."""
+    try:
+        with urllib.request.urlopen(f"{url}/health", timeout=5) as response:
+            return response.status == 200
+    except OSError:
+        return False
+
+
+def browse_command(directory: Path) -> str:
+    """The command that serves an embedded sweep's results after the sweep has ended."""
+    return (f"mlflow server --backend-store-uri sqlite:///{directory / 'mlflow.db'} "
+            f"--artifacts-destination {directory / 'artifacts'} --host {LOOPBACK} --port 5000")
+
+
+def job_client(address: str):
+    """A Ray Jobs client for the dashboard at `address`; a refused connection is a one-line error."""
+    import ray
+    from ray.job_submission import JobSubmissionClient
+
+    try:
+        return JobSubmissionClient(address)
+    except (ConnectionError, ray.exceptions.AuthenticationError, RuntimeError) as err:
+        fail(f"cannot reach the Ray dashboard at {address}: {first_line(err)}")

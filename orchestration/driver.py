@@ -1,0 +1,310 @@
+"""The sweep driver: it prepares the datasets, starts (or reaches) MLflow and Ray, runs the trials with
+Ray Tune, and settles their MLflow runs when Tune returns.
+
+The sweep directory (`<storage>/<name>/`) holds:
+
+- `spec.yaml`: the spec as written; `resume` and `rerun-failed` read it back;
+- `sweep.json`: the experiment and where it is tracked (a tracking URI without its credentials, or
+  null for the embedded server, with the address of the embedded server last started);
+- `job.json`: a submitted sweep's Ray Job id and dashboard address;
+- `mlflow/`: the embedded tracking server's SQLite file and artifacts;
+- `data/`: datasets generated offline for the sweep;
+- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
+
+from hiqc.errors import fail
+
+from orchestration import cluster
+from orchestration.spec import Sweep, load_spec
+from orchestration.tracking import client_for, experiment_id_for, git_commit, redact_uri, settle_runs, sweep_runs
+from orchestration.trainable import TrialNames, TrialRuntime, run_trial
+
+TUNE_DIR = "tune"
+MLFLOW_DIR = "mlflow"
+SPEC_FILE = "spec.yaml"
+RECORD_FILE = "sweep.json"
+JOB_FILE = "job.json"
+CHECKPOINTS_KEPT = 2
+GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
+
+# How a run's MLflow status and failure tag read as a trial state, in the order states are listed.
+STATES = ("finished", "running", "pending", "failed", "diverged", "killed")
+
+
+def load_sweep(name: str, storage: Path) -> Sweep:
+    """The sweep `name` found again under `storage`, from the spec saved when it first ran."""
+    directory = Path(storage).expanduser().absolute() / name
+    if not (directory / SPEC_FILE).is_file():
+        fail(f"no sweep named {name!r} in {directory.parent} (no {SPEC_FILE} in {directory}); "
+             f"pass --storage if the spec set another storage directory")
+    return load_spec(directory / SPEC_FILE, storage=Path(storage).expanduser().absolute())
+
+
+def without_credentials(uri: str) -> str:
+    parts = urlsplit(uri)
+    return urlunsplit(parts._replace(netloc=parts.netloc.rsplit("@", 1)[-1]))
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
+    """The tracking server the sweep reports to: --tracking-uri, else the one it used before, else the
+    spec's; None for the embedded server."""
+    recorded = read_json(sweep.directory / RECORD_FILE)
+    return given or recorded.get("tracking_uri") or sweep.spec.mlflow.tracking_uri
+
+
+def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
+    """Where to read the sweep's runs from: its tracking server; for the embedded store, its server
+    while one runs (the SQLite file has one writer, which may be creating its tables), else the SQLite
+    file itself. None when no run can have been recorded yet."""
+    uri = tracking_uri_of(sweep, given)
+    if uri:
+        return uri
+    embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
+    if embedded and cluster.server_answers(embedded):
+        return embedded
+    database = sweep.directory / MLFLOW_DIR / "mlflow.db"
+    return f"sqlite:///{database}" if database.is_file() else None
+
+
+def check_datasets(sweep: Sweep) -> None:
+    """Before anything starts: the files of every environment that is not generated are there (OGBench
+    ones are downloaded into the cache when missing and the network allows), else a one-line error."""
+    from hiqc.data import find_dataset_files
+
+    for env in sweep.spec.environments:
+        if env.source != "generate":
+            find_dataset_files(env.id, sweep.dataset_dir(env))
+
+
+def generate_datasets(sweep: Sweep) -> None:
+    """Generate the offline datasets, once per sweep (files already there are kept), so that every
+    trial reads the same files."""
+    from hiqc.data import dataset_paths
+    from hiqc.data.generate import generate
+
+    from orchestration.spec import generation_size
+
+    for env in sweep.spec.environments:
+        directory = sweep.dataset_dir(env)
+        if env.source != "generate" or all(path.is_file() for path in dataset_paths(env.id, directory)):
+            continue
+        episodes, episode_steps = generation_size(env)
+        print(f"generating {env.id} ({episodes} episodes x {episode_steps} steps) into {directory}", flush=True)
+        generate(env.id, directory, num_episodes=episodes, episode_steps=episode_steps, seed=env.data_seed,
+                 workers=GENERATION_WORKERS, progress=True)
+
+
+@contextlib.contextmanager
+def tracking_server(sweep: Sweep, uri: str | None) -> Iterator[tuple[str, cluster.MlflowServer | None]]:
+    """The URI trials log to: `uri`, or an embedded server over the sweep's SQLite file, started here and
+    stopped on leaving. Started before Ray connects and waited for after, so the two start together."""
+    if uri:
+        yield uri, None
+        return
+    server = cluster.MlflowServer(sweep.directory / MLFLOW_DIR)
+    server.start()
+    try:
+        yield server.url, server
+    finally:
+        server.stop()
+
+
+def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str):
+    from ray import tune
+
+    resources = sweep.spec.resources
+    trainable = tune.with_resources(tune.with_parameters(run_trial, runtime=runtime),
+                                    {"cpu": resources.cpu, "gpu": resources.gpu})
+    experiment = sweep.directory / TUNE_DIR
+    if mode != "run" and tune.Tuner.can_restore(str(experiment)):
+        # Finished trials are kept, unfinished ones continue from their last checkpoints, and trials that
+        # errored for good run again (from their last checkpoints) only when asked to.
+        return tune.Tuner.restore(str(experiment), trainable, resume_unfinished=True,
+                                  resume_errored=mode == "rerun-failed")
+    names = TrialNames(list(sweep.trials))
+    return tune.Tuner(
+        trainable,
+        param_space={"trial_key": tune.grid_search([trial.key for trial in sweep.trials])},
+        tune_config=tune.TuneConfig(
+            max_concurrent_trials=sweep.spec.max_concurrent_trials,
+            reuse_actors=False,
+            trial_name_creator=names.trial_name,
+            trial_dirname_creator=names.dirname,
+        ),
+        run_config=tune.RunConfig(
+            name=TUNE_DIR,
+            storage_path=str(sweep.directory),
+            failure_config=tune.FailureConfig(max_failures=sweep.spec.max_failures),
+            checkpoint_config=tune.CheckpointConfig(num_to_keep=CHECKPOINTS_KEPT),
+            verbose=1,
+        ),
+    )
+
+
+def check_mode(sweep: Sweep, mode: str) -> None:
+    from ray import tune
+
+    if mode == "run" and tune.Tuner.can_restore(str(sweep.directory / TUNE_DIR)):
+        fail(f"sweep {sweep.name!r} already ran in {sweep.directory}; continue it with `hiqc sweep resume {sweep.name} "
+             f"--storage {sweep.directory.parent}` (or `rerun-failed`), or give the spec another name")
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """A SIGTERM (`ray job stop`, a scheduler preempting the driver) stops the sweep as Ctrl-C does: Tune
+    stops the trials and saves its state, and the stopped trials' runs are marked KILLED."""
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: os.kill(os.getpid(), signal.SIGINT))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_sweep(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None = None) -> int:
+    """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep.
+    Returns 0 when every trial finished, 1 otherwise."""
+    with sigterm_as_interrupt():
+        return run_sweep_trials(sweep, mode, address, tracking_uri, commit)
+
+
+def run_sweep_trials(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None) -> int:
+    check_mode(sweep, mode)
+    check_datasets(sweep)
+    print(f"sweep {sweep.name}: {len(sweep.trials)} trials in {sweep.directory}", flush=True)
+    uri = tracking_uri_of(sweep, tracking_uri)
+    commit = commit or git_commit(cluster.PROJECT_ROOT)
+    with tracking_server(sweep, uri) as (trial_uri, server), cluster.ray_connection(address) as ray_where:
+        print(f"running on {ray_where}", flush=True)
+        generate_datasets(sweep)
+        sweep.directory.mkdir(parents=True, exist_ok=True)
+        (sweep.directory / SPEC_FILE).write_text(sweep.text)
+        if server:
+            server.wait_until_ready()
+        write_json(sweep.directory / RECORD_FILE, {
+            "name": sweep.name, "experiment": sweep.experiment, "tracking_uri": without_credentials(uri) if uri else None,
+            "embedded_server": server.url if server else None,
+        })
+        print(f"MLflow: {redact_uri(trial_uri)} (experiment {sweep.experiment!r})", flush=True)
+        client = client_for(trial_uri)
+        experiment_id = experiment_id_for(client, sweep.experiment)
+        runtime = TrialRuntime(
+            trials={trial.key: trial for trial in sweep.trials}, tracking_uri=trial_uri, experiment_id=experiment_id,
+            spec_text=sweep.text, commit=commit, gpu_fraction=sweep.spec.resources.gpu,
+        )
+        errors: dict[str, str] = {}
+        try:
+            results = make_tuner(sweep, runtime, mode).fit()
+            errors = {result.config["trial_key"]: error_reason(result.error) for result in results if result.error}
+        finally:
+            settle_runs(client, experiment_id, sweep.name, errors)
+        states = trial_states(sweep, client, experiment_id)
+    print_states(sweep, states)
+    if server:
+        print(f"browse the results: {cluster.browse_command(server.directory)}  (then open http://{cluster.LOOPBACK}:5000)")
+    else:
+        print(f"browse the results: {redact_uri(trial_uri)} (experiment {sweep.experiment!r})")
+    if any(state != "finished" for state, _ in states.values()):
+        print(f"not every trial finished: `hiqc sweep status {sweep.name} --storage {sweep.directory.parent}`; "
+              f"continue with `hiqc sweep resume` or `hiqc sweep rerun-failed`")
+        return 1
+    return 0
+
+
+def error_reason(error: BaseException) -> str:
+    """One line for a trial's final Tune error: the exception line of a remote traceback, or the first."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    exception_lines = [line for line in lines if line.split(":", 1)[0].split(".")[-1].endswith(("Error", "Exception"))]
+    return (exception_lines or lines or [type(error).__name__])[-1]
+
+
+def trial_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, tuple[str, object]]:
+    """Each trial's state and MLflow run (None before it started), by trial key."""
+    runs = sweep_runs(client, experiment_id, sweep.name) if experiment_id else {}
+    return {trial.key: (run_state(runs.get(trial.key)), runs.get(trial.key)) for trial in sweep.trials}
+
+
+def run_state(run) -> str:
+    from orchestration.tracking import DIVERGED_PREFIX, FAILURE_TAG
+
+    if run is None or run.info.status == "SCHEDULED":
+        return "pending"
+    if run.info.status == "FAILED":
+        return "diverged" if run.data.tags.get(FAILURE_TAG, "").startswith(DIVERGED_PREFIX) else "failed"
+    return run.info.status.lower()
+
+
+def print_states(sweep: Sweep, states: dict[str, tuple[str, object]]) -> None:
+    from orchestration.tracking import EVAL_OVERALL_METRIC, FAILURE_TAG
+
+    counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
+    print(f"sweep {sweep.name}: " + ", ".join(f"{count} {state}" for state, count in counts.items() if count))
+    width = max(len(trial.run_name) for trial in sweep.trials)
+    print(f"  {'state':<9} {'trial':<{width}} {'key':<16} {'success':>7}  failure")
+    for trial in sweep.trials:
+        state, run = states[trial.key]
+        success = run.data.metrics.get(EVAL_OVERALL_METRIC) if run else None
+        failure = run.data.tags.get(FAILURE_TAG, "") if run else ""
+        print(f"  {state:<9} {trial.run_name:<{width}} {trial.key:<16} "
+              f"{'' if success is None else f'{success:.3f}':>7}  {failure}")
+
+
+def print_trial_table(sweep: Sweep) -> None:
+    """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials."""
+    spec = sweep.spec
+    points = len(sweep.trials) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
+    plural = lambda count, word: f"{count} {word}{'' if count == 1 else 's'}"  # noqa: E731
+    print(f"sweep {sweep.name}: {plural(len(sweep.trials), 'trial')} = {plural(len(spec.methods), 'method')} x "
+          f"{plural(len(spec.environments), 'environment')} x {plural(points, 'grid point')} x {plural(len(spec.seeds), 'seed')}")
+    print(f"directory: {sweep.directory}")
+    tracking = redact_uri(spec.mlflow.tracking_uri) if spec.mlflow.tracking_uri else (
+        f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
+    print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
+    print(f"each trial: {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU; "
+          f"at most {spec.max_concurrent_trials or 'as many as fit'} at once; retried up to {spec.max_failures} times")
+    width = max(len(trial.run_name) for trial in sweep.trials)
+    print(f"  {'#':>4}  {'key':<16}  {'trial':<{width}}  overrides")
+    for index, trial in enumerate(sweep.trials):
+        overrides = json.dumps(trial.overrides, sort_keys=True)
+        print(f"  {index:>4}  {trial.key:<16}  {trial.run_name:<{width}}  {overrides}")
+
+
+def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
+    """What `hiqc sweep status` shows: a submitted sweep's job, then every trial's state."""
+    from orchestration.job import describe_job
+
+    job = read_json(sweep.directory / JOB_FILE)
+    if job:
+        print(describe_job(job))
+    uri = status_store_uri(sweep, tracking_uri)
+    experiment_id = None
+    if uri:
+        client = client_for(uri)
+        experiment = client.get_experiment_by_name(sweep.experiment)
+        experiment_id = experiment.experiment_id if experiment else None
+        print(f"MLflow: {redact_uri(uri)} (experiment {sweep.experiment!r})")
+    else:
+        client = None
+        print("MLflow: nothing recorded yet")
+    print_states(sweep, trial_states(sweep, client, experiment_id))
+    return 0

@@ -1,0 +1,243 @@
+"""MLflow bookkeeping of a sweep, written exactly as docs/tracking.md says (the dashboards read that).
+
+Each trial has exactly one MLflow run, found again by its `hiqc.trial_key` tag: a retried or resumed
+trial re-attaches to it, and metric steps at or below the last step already logged are skipped, so a
+trial that repeats steps after restoring an older checkpoint never logs a step twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit, urlunsplit
+
+from hiqc.errors import fail
+
+from orchestration.spec import Trial, axis_value_label, has_credentials
+
+TRIAL_KEY_TAG = "hiqc.trial_key"
+SWEEP_TAG = "hiqc.sweep"
+FAILURE_TAG = "hiqc.failure"
+AXIS_TAG_PREFIX = "hiqc.axis."
+# Logged at every log interval and every evaluation: their last steps say where a run got to.
+PROGRESS_METRIC = "perf/steps_per_second"
+EVAL_OVERALL_METRIC = "eval/overall_success"
+CONFIG_ARTIFACT = "config.json"
+SPEC_ARTIFACT = "spec.yaml"
+VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
+# MLflow accepts at most this many params in one log_batch call.
+PARAMS_PER_BATCH = 100
+MAX_FAILURE_LENGTH = 500
+RUNS_PAGE_SIZE = 1000
+DIVERGED_PREFIX = "diverged: "
+ERRORED_PREFIX = "errored: "
+
+
+def redact_uri(uri: str) -> str:
+    """`uri` with any `user:password@` replaced, for printing and logging."""
+    if not has_credentials(uri):
+        return uri
+    parts = urlsplit(uri)
+    return urlunsplit(parts._replace(netloc="***@" + parts.netloc.rsplit("@", 1)[1]))
+
+
+def client_for(tracking_uri: str):
+    from mlflow import MlflowClient
+
+    # MLflow prints a "View run at <tracking URI>" line when a run ends; the URI may hold credentials.
+    os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
+    return MlflowClient(tracking_uri=tracking_uri)
+
+
+def experiment_id_for(client, name: str) -> str:
+    """The id of the active experiment `name`, created when missing."""
+    from mlflow.exceptions import MlflowException
+
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        try:
+            return client.create_experiment(name)
+        except MlflowException:  # another driver created it in between
+            experiment = client.get_experiment_by_name(name)
+    if experiment.lifecycle_stage != "active":
+        fail(f"MLflow experiment {name!r} is deleted; restore it in MLflow or set mlflow.experiment to another name")
+    return experiment.experiment_id
+
+
+def git_commit(directory: Path) -> str:
+    """The commit of the code in `directory`, with `-dirty` when tracked files have changed."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(directory), *args], capture_output=True, text=True)
+
+    try:
+        head = git("rev-parse", "HEAD")
+    except OSError:
+        return "unknown"
+    if head.returncode:
+        return "unknown"
+    dirty = git("diff-index", "--quiet", "HEAD", "--").returncode != 0
+    return head.stdout.strip() + ("-dirty" if dirty else "")
+
+
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for package in VERSIONED_PACKAGES:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = "not installed"
+    return versions
+
+
+def trial_tags(trial: Trial, commit: str) -> dict[str, str]:
+    tags = {
+        SWEEP_TAG: trial.sweep,
+        "hiqc.method": trial.method,
+        "hiqc.env": trial.env,
+        "hiqc.seed": str(trial.seed),
+        TRIAL_KEY_TAG: trial.key,
+        "hiqc.variant": trial.variant,
+        "hiqc.overrides": json.dumps(trial.overrides, sort_keys=True),
+        "hiqc.git_commit": commit,
+        "hiqc.versions": json.dumps(package_versions(), sort_keys=True),
+    }
+    tags.update({AXIS_TAG_PREFIX + key: axis_value_label(value) for key, value in trial.axes.items()})
+    return tags
+
+
+def param_value(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def one_line(text: str) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= MAX_FAILURE_LENGTH else line[: MAX_FAILURE_LENGTH - 3] + "..."
+
+
+def find_run(client, experiment_id: str, key: str):
+    """The run of trial `key`, or None. More than one would be a duplicate this module never makes."""
+    runs = client.search_runs([experiment_id], filter_string=f"tags.`{TRIAL_KEY_TAG}` = '{key}'",
+                              order_by=["attributes.start_time ASC"])
+    return runs[0] if runs else None
+
+
+def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
+    """Every run of `sweep`, by trial key."""
+    runs, token = {}, None
+    while True:
+        page = client.search_runs([experiment_id], filter_string=f"tags.`{SWEEP_TAG}` = '{sweep}'",
+                                  max_results=RUNS_PAGE_SIZE, order_by=["attributes.start_time ASC"], page_token=token)
+        for run in page:
+            runs.setdefault(run.data.tags.get(TRIAL_KEY_TAG), run)
+        token = page.token
+        if not token:
+            return runs
+
+
+def last_logged_step(client, run_id: str, metric: str) -> int:
+    history = client.get_metric_history(run_id, metric)
+    return max((point.step for point in history), default=-1)
+
+
+def now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class TrialRun:
+    """The MLflow run of one trial, as seen from the process training it."""
+
+    def __init__(self, client, run_id: str, status: str, last_train_step: int, last_eval_step: int):
+        self.client = client
+        self.run_id = run_id
+        self.status = status  # as found on attaching
+        self.last_train_step = last_train_step
+        self.last_eval_step = last_eval_step
+
+    @classmethod
+    def attach(cls, client, experiment_id: str, trial: Trial, spec_text: str, commit: str) -> "TrialRun":
+        """Find the trial's run by its key, or create it; make sure it holds the trial's params and
+        artifacts (a first attempt may have died in between) and mark it RUNNING unless it is FINISHED."""
+        run = find_run(client, experiment_id, trial.key)
+        if run is None:
+            run = client.create_run(experiment_id, run_name=trial.run_name, tags=trial_tags(trial, commit))
+            found = cls(client, run.info.run_id, run.info.status, -1, -1)
+            found.log_inputs(trial, spec_text, logged_params={})
+            return found
+        found = cls(client, run.info.run_id, run.info.status,
+                    last_logged_step(client, run.info.run_id, PROGRESS_METRIC),
+                    last_logged_step(client, run.info.run_id, EVAL_OVERALL_METRIC))
+        if run.info.status == "FINISHED":
+            return found
+        found.log_inputs(trial, spec_text, logged_params=run.data.params)
+        if FAILURE_TAG in run.data.tags:
+            client.delete_tag(run.info.run_id, FAILURE_TAG)
+        client.update_run(run.info.run_id, status="RUNNING")
+        return found
+
+    @property
+    def finished(self) -> bool:
+        return self.status == "FINISHED"
+
+    def log_inputs(self, trial: Trial, spec_text: str, logged_params: dict[str, str]) -> None:
+        from mlflow.entities import Param
+
+        params = {key: param_value(value) for key, value in sorted(trial.config.items())}
+        changed = sorted(key for key, value in logged_params.items() if params.get(key) != value)
+        if changed:
+            fail(f"trial {trial.run_name}: its resolved config differs from the one its MLflow run {self.run_id} "
+                 f"was started with ({', '.join(changed)}); the code's defaults changed, so run it as a new sweep")
+        missing = [Param(key, value) for key, value in params.items() if key not in logged_params]
+        for start in range(0, len(missing), PARAMS_PER_BATCH):
+            self.client.log_batch(self.run_id, params=missing[start:start + PARAMS_PER_BATCH])
+        present = {artifact.path for artifact in self.client.list_artifacts(self.run_id)}
+        if CONFIG_ARTIFACT not in present:
+            self.client.log_text(self.run_id, json.dumps(trial.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
+        if SPEC_ARTIFACT not in present:
+            self.client.log_text(self.run_id, spec_text, SPEC_ARTIFACT)
+
+    def log_train(self, step: int, metrics: dict[str, float]) -> None:
+        if step <= self.last_train_step:
+            return
+        self.log_metrics(step, metrics)
+        self.last_train_step = step
+
+    def log_eval(self, step: int, results: dict[str, float]) -> None:
+        if step <= self.last_eval_step:
+            return
+        self.log_metrics(step, {f"eval/{task}_success": value for task, value in results.items()})
+        self.last_eval_step = step
+
+    def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        from mlflow.entities import Metric
+
+        timestamp = now_ms()
+        # One request, one transaction on the server: a killed trial leaves all of a step or none.
+        self.client.log_batch(self.run_id, metrics=[Metric(key, float(value), timestamp, step) for key, value in metrics.items()])
+
+    def finish(self) -> None:
+        self.client.set_terminated(self.run_id, "FINISHED")
+
+    def fail(self, reason: str) -> None:
+        self.client.set_tag(self.run_id, FAILURE_TAG, one_line(reason))
+        self.client.set_terminated(self.run_id, "FAILED")
+
+
+def settle_runs(client, experiment_id: str, sweep: str, errors: dict[str, str]) -> None:
+    """After Tune returned, nothing of the sweep runs: a run still RUNNING was stopped (KILLED), or its
+    trial errored for good (`errors`, by trial key; FAILED with the reason)."""
+    for key, run in sweep_runs(client, experiment_id, sweep).items():
+        if run.info.status == "FINISHED":
+            continue
+        if key in errors:
+            # The trial's own reason (a Python error it caught) is more precise than Tune's.
+            if FAILURE_TAG not in run.data.tags:
+                client.set_tag(run.info.run_id, FAILURE_TAG, one_line(ERRORED_PREFIX + errors[key]))
+            if run.info.status != "FAILED":
+                client.set_terminated(run.info.run_id, "FAILED")
+        elif run.info.status == "RUNNING":
+            client.set_terminated(run.info.run_id, "KILLED")

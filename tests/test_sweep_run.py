@@ -1,0 +1,384 @@
+"""Sweeps run for real: the `hiqc sweep` command on a local Ray with its embedded MLflow server, and on
+a two-node Ray cluster started here with token authentication (through its address, and as a Ray Job);
+a trial worker and a sweep driver killed mid-run; a trial whose loss goes NaN.
+
+Tiny networks, a tiny offline-generated pointmaze dataset, one evaluation episode per task. Every Ray
+node and MLflow server started here is stopped by its process id, and the tests check that the
+sweep command leaves none of its own behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from orchestration.spec import load_spec
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parent.parent
+POINTMAZE = "pointmaze-medium-navigate-v0"
+TINY_OVERRIDES = {"hidden_dims": [32, 32], "batch_size": 64}
+TINY_TRAINING = {"steps": 1000, "log_every": 250, "eval_every": 500, "eval_episodes": 1, "checkpoint_every": 500}
+# Long enough (an evaluation every 1000 steps) for a test to kill a process between two checkpoints.
+KILLABLE_TRAINING = {"steps": 5000, "log_every": 250, "eval_every": 1000, "eval_episodes": 1, "checkpoint_every": 1000}
+SWEEP_TIMEOUT_S = 400
+NODE_START_TIMEOUT_S = 120
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def base_env(**extra: str) -> dict[str, str]:
+    env = {key: value for key, value in os.environ.items() if not key.startswith("RAY_")}
+    env.update(JAX_PLATFORMS="cpu", PATH=f"{BIN}{os.pathsep}{env.get('PATH', '')}", **extra)
+    return env
+
+
+def write_spec(directory: Path, name: str, **fields) -> Path:
+    spec = {"name": name, "methods": ["gcbc"], "seeds": [0], "overrides": TINY_OVERRIDES, "training": TINY_TRAINING,
+            "storage": str(directory / "sweeps"), **fields}
+    path = directory / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return path
+
+
+def hiqc(*args: str, env: dict, timeout: float = SWEEP_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "hiqc"), *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def wait_for(condition, timeout: float, what: str, interval: float = 0.5):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Live processes (other than this one) whose command line contains `text`."""
+    import psutil
+
+    found = []
+    for process in psutil.process_iter(["pid", "cmdline"]):
+        if process.info["pid"] != os.getpid() and text in " ".join(process.info["cmdline"] or []):
+            found.append(process.info["pid"])
+    return found
+
+
+def runs_of(tracking_uri: str, experiment: str) -> list:
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri)
+    found = client.get_experiment_by_name(experiment)
+    return client.search_runs([found.experiment_id]) if found else []
+
+
+def steps(tracking_uri: str, run_id: str, metric: str) -> list[int]:
+    from mlflow import MlflowClient
+
+    return [point.step for point in MlflowClient(tracking_uri).get_metric_history(run_id, metric)]
+
+
+def assert_one_finished_run_per_trial(tracking_uri: str, spec_path: Path) -> dict:
+    """Exactly one FINISHED run per trial, each with every step logged once; returns runs by trial key."""
+    sweep = load_spec(spec_path)
+    runs = runs_of(tracking_uri, sweep.experiment)
+    by_key = {run.data.tags["hiqc.trial_key"]: run for run in runs}
+    assert len(runs) == len(by_key) == len(sweep.trials) and set(by_key) == {trial.key for trial in sweep.trials}
+    for trial in sweep.trials:
+        every, evals, total = trial.config["log_every"], trial.config["eval_every"], trial.config["steps"]
+        run = by_key[trial.key]
+        assert run.info.status == "FINISHED", (trial.run_name, run.info.status, run.data.tags.get("hiqc.failure"))
+        assert steps(tracking_uri, run.info.run_id, "train/total_loss") == list(range(every, total + 1, every))
+        assert steps(tracking_uri, run.info.run_id, "perf/steps_per_second") == list(range(every, total + 1, every))
+        for task in ("task1", "task2", "task3", "task4", "task5", "overall"):
+            assert steps(tracking_uri, run.info.run_id, f"eval/{task}_success") == list(range(evals, total + 1, evals))
+    return by_key
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    from hiqc.data.generate import generate
+
+    directory = tmp_path_factory.mktemp("sweep-data")
+    generate(POINTMAZE, directory, num_episodes=20, episode_steps=200, seed=0, workers=2, progress=False)
+    return directory
+
+
+class RayNode:
+    """One `ray start --block` process: stopping it (SIGTERM to its pid) stops the node's processes."""
+
+    def __init__(self, args: list[str], env: dict, log: Path):
+        self.temp_dir = tempfile.mkdtemp(prefix="hiqc-ray-", dir="/tmp")  # short: Ray's socket paths live in it
+        self.log = log
+        with log.open("w") as out:
+            self.process = subprocess.Popen(
+                [str(BIN / "ray"), "start", *args, "--temp-dir", self.temp_dir, "--node-ip-address=127.0.0.1",
+                 "--num-cpus=1", "--disable-usage-stats", "--block",
+                 # Two nodes on one machine: each node's agents on their own ports.
+                 f"--dashboard-agent-listen-port={free_port()}", f"--dashboard-agent-grpc-port={free_port()}",
+                 f"--runtime-env-agent-port={free_port()}", f"--metrics-export-port={free_port()}"],
+                env=env, stdout=out, stderr=subprocess.STDOUT)
+        wait_for(lambda: "Ray runtime started" in log.read_text() or self.process.poll() is not None,
+                 NODE_START_TIMEOUT_S, f"the Ray node of {log.name}")
+        assert self.process.poll() is None, log.read_text()[-3000:]
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(90)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        shutil.rmtree(self.temp_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A head and a worker node on this machine, 1 CPU each, with token authentication."""
+    logs = tmp_path_factory.mktemp("ray-logs")
+    token = secrets.token_hex(32)
+    env = base_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token)
+    gcs_port, dashboard_port = free_port(), free_port()
+    head = RayNode(["--head", f"--port={gcs_port}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard_port}"],
+                   env, logs / "head.log")
+    try:
+        # Its own temp dir too: nodes sharing one would unpack a job's working directory over each other.
+        worker = RayNode([f"--address=127.0.0.1:{gcs_port}"], env, logs / "worker.log")
+    except BaseException:
+        head.stop()
+        raise
+    try:
+        yield {"gcs": f"127.0.0.1:{gcs_port}", "dashboard": f"http://127.0.0.1:{dashboard_port}", "env": env, "token": token}
+    finally:
+        worker.stop()
+        head.stop()
+
+
+@pytest.fixture(scope="module")
+def mlflow_server(tmp_path_factory):
+    """A real MLflow tracking server that the cluster tests pass as --tracking-uri."""
+    from orchestration.cluster import MlflowServer
+
+    server = MlflowServer(tmp_path_factory.mktemp("mlflow"))
+    server.start()
+    try:
+        server.wait_until_ready()
+        yield server.url
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def token_in_env(cluster, monkeypatch):
+    """This test process talks to the cluster (state API, Jobs API) with the cluster's token."""
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN", cluster["token"])
+
+
+def test_smoke_sweep_end_to_end_on_local_ray(tmp_path):
+    """sweeps/smoke.yaml, reduced (one seed, a smaller dataset, tiny networks, fewer steps), run as the
+    README runs it: a local Ray and the embedded MLflow server, which are both gone afterwards."""
+    smoke = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())
+    smoke.update(seeds=[0], overrides=TINY_OVERRIDES, training=TINY_TRAINING, storage=str(tmp_path / "sweeps"),
+                 environments=[{**smoke["environments"][0], "episodes": 20, "episode_steps": 200}])
+    spec_path = tmp_path / "smoke.yaml"
+    spec_path.write_text(yaml.safe_dump(smoke, sort_keys=False))
+    sweep = load_spec(spec_path)
+
+    result = hiqc("sweep", "run", str(spec_path), env=base_env())
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    database = sweep.directory / "mlflow" / "mlflow.db"
+    assert f"browse the results: mlflow server --backend-store-uri sqlite:///{database}" in result.stdout
+    assert processes_mentioning(str(sweep.directory)) == []  # the MLflow server and Ray are gone
+
+    store = f"sqlite:///{database}"
+    by_key = assert_one_finished_run_per_trial(store, spec_path)
+    for trial in sweep.trials:
+        run = by_key[trial.key]
+        tags = run.data.tags
+        assert run.info.run_name == trial.run_name == f"{trial.method}/{POINTMAZE}/s0"
+        assert (tags["hiqc.sweep"], tags["hiqc.method"], tags["hiqc.env"], tags["hiqc.seed"]) == ("smoke", trial.method, POINTMAZE, "0")
+        assert tags["hiqc.variant"] == "default" and json.loads(tags["hiqc.overrides"]) == trial.overrides
+        assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", tags["hiqc.git_commit"])
+        assert set(json.loads(tags["hiqc.versions"])) == {"jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc"}
+        assert "hiqc.failure" not in tags
+        assert run.data.params == {key: value if isinstance(value, str) else json.dumps(value)
+                                   for key, value in trial.config.items()}
+        artifacts = sweep.directory / "mlflow" / "artifacts" / run.info.experiment_id / run.info.run_id / "artifacts"
+        assert json.loads((artifacts / "config.json").read_text()) == trial.config
+        assert (artifacts / "spec.yaml").read_text() == spec_path.read_text()
+        assert 0.0 <= run.data.metrics["eval/overall_success"] <= 1.0
+
+    status = hiqc("sweep", "status", "smoke", "--storage", str(tmp_path / "sweeps"), env=base_env())
+    assert status.returncode == 0 and f"sweep smoke: {len(sweep.trials)} finished" in status.stdout, status.stdout + status.stderr
+    again = hiqc("sweep", "run", str(spec_path), env=base_env())
+    assert again.returncode == 2 and "already ran" in again.stderr and "hiqc sweep resume smoke" in again.stderr
+
+
+def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(tmp_path, dataset_dir, cluster, mlflow_server):
+    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
+    # lr 1e30 makes the loss non-finite within the first log interval.
+    spec_path = write_spec(tmp_path, "two-node", environments=[source], grid={"lr": [0.0003, 1.0e30]}, max_failures=2)
+    sweep = load_spec(spec_path)
+    result = hiqc("sweep", "run", str(spec_path), "--address", cluster["gcs"], "--tracking-uri", mlflow_server, env=cluster["env"])
+    output = result.stdout + result.stderr
+    assert result.returncode == 1, output[-6000:]  # not every trial finished
+    assert f"running on Ray cluster at {cluster['gcs']}" in output and cluster["token"] not in output
+
+    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(mlflow_server, "two-node")}
+    assert len(runs) == 2
+    good, diverged = sorted(sweep.trials, key=lambda trial: trial.config["lr"])
+    assert runs[good.key].info.status == "FINISHED"
+    assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags["hiqc.variant"] == "lr=1e+30"
+    assert runs[diverged.key].data.tags["hiqc.axis.lr"] == "1e+30"
+    assert runs[diverged.key].data.tags["hiqc.failure"].startswith("diverged: loss became non-finite at step 250")
+    # One attempt only: a retry would have printed its own line (or Ray's "[repeated ...]" count).
+    lines = [line for line in output.splitlines() if f"({diverged.key}) diverged" in line]
+    assert len(lines) == 1 and "repeated" not in lines[0], lines
+    assert steps(mlflow_server, runs[diverged.key].info.run_id, "perf/steps_per_second") == []
+
+    # A client without the cluster's token is refused, with one line and nothing started.
+    no_token = base_env(RAY_AUTH_MODE="token", HOME=str(tmp_path))  # no RAY_AUTH_TOKEN, no ~/.ray/auth_token
+    other = write_spec(tmp_path, "refused", environments=[source])
+    refused = hiqc("sweep", "run", str(other), "--address", cluster["gcs"], "--tracking-uri", mlflow_server, env=no_token)
+    # (Ray logs its connection attempt on stderr before the error line.)
+    assert refused.returncode == 2 and refused.stderr.count("hiqc: error:") == 1, refused.stderr
+    error = refused.stderr.splitlines()[-1]
+    assert error.startswith("hiqc: error: cannot connect to the Ray cluster") and "Token authentication" in error
+    refused = hiqc("sweep", "submit", str(other), "--address", cluster["dashboard"], env=no_token)
+    assert refused.returncode == 2 and "cannot reach the Ray dashboard" in refused.stderr, refused.stderr
+    wrong = hiqc("sweep", "submit", str(other), "--address", cluster["dashboard"],
+                 env={**no_token, "RAY_AUTH_TOKEN": secrets.token_hex(32)})
+    assert wrong.returncode == 2 and "Invalid authentication token" in wrong.stderr, wrong.stderr
+    assert runs_of(mlflow_server, "refused") == []
+
+
+def test_submitted_sweep_runs_as_a_ray_job(tmp_path, dataset_dir, cluster, mlflow_server, token_in_env):
+    from ray.job_submission import JobStatus, JobSubmissionClient
+
+    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
+    spec_path = write_spec(tmp_path, "submitted", environments=[source])
+    result = hiqc("sweep", "submit", str(spec_path), "--address", cluster["dashboard"], "--tracking-uri", mlflow_server,
+                  env=cluster["env"])
+    assert result.returncode == 0, result.stderr[-4000:]
+    job_id = result.stdout.splitlines()[0]
+    client = JobSubmissionClient(cluster["dashboard"])
+    final = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}
+    status = wait_for(lambda: (s := client.get_job_status(job_id)) in final and s, SWEEP_TIMEOUT_S, f"job {job_id}")
+    logs = client.get_job_logs(job_id)
+    assert status == JobStatus.SUCCEEDED, logs[-6000:]
+    assert cluster["token"] not in logs
+    assert_one_finished_run_per_trial(mlflow_server, spec_path)
+
+    shown = hiqc("sweep", "status", "submitted", "--storage", str(tmp_path / "sweeps"), "--tracking-uri", mlflow_server,
+                 env=cluster["env"])
+    assert f"job {job_id} at {cluster['dashboard']}: SUCCEEDED" in shown.stdout, shown.stdout + shown.stderr
+    assert "sweep submitted: 1 finished" in shown.stdout
+
+
+def trial_worker_pid(dashboard: str) -> int | None:
+    """The process of the one live Tune trial on the cluster."""
+    from ray.util.state import list_actors
+
+    actors = list_actors(address=dashboard, filters=[("state", "=", "ALIVE"), ("class_name", "=", "ImplicitFunc")], detail=True)
+    return actors[0].pid if len(actors) == 1 else None
+
+
+def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: str | None = None) -> bool:
+    for run in runs_of(tracking_uri, experiment):
+        if run_name is None or run.info.run_name == run_name:
+            if max(steps(tracking_uri, run.info.run_id, "eval/overall_success"), default=0) >= step:
+                return True
+    return False
+
+
+def resumed_step(output: str, trial_key: str) -> int:
+    found = re.findall(rf"\({trial_key}\): resuming from its checkpoint at step (\d+)", output)
+    assert len(found) == 1, output[-6000:]
+    return int(found[0])
+
+
+def test_killed_trial_worker_resumes_from_its_checkpoint(tmp_path, dataset_dir, cluster, mlflow_server, token_in_env):
+    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
+    spec_path = write_spec(tmp_path, "killed-trial", environments=[source], training=KILLABLE_TRAINING, max_failures=1)
+    (trial,) = load_spec(spec_path).trials
+    log = tmp_path / "driver.log"
+    with log.open("w") as out:
+        driver = subprocess.Popen([str(BIN / "hiqc"), "sweep", "run", str(spec_path), "--address", cluster["gcs"],
+                                   "--tracking-uri", mlflow_server], env=cluster["env"], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        # By the second evaluation, Tune holds the checkpoint of step 1000.
+        wait_for(lambda: eval_step_reached(mlflow_server, "killed-trial", 2000), SWEEP_TIMEOUT_S, "the evaluation at step 2000")
+        os.kill(wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker"), signal.SIGKILL)
+        assert driver.wait(SWEEP_TIMEOUT_S) == 0, log.read_text()[-6000:]
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+    assert 1000 <= resumed_step(log.read_text(), trial.key) < KILLABLE_TRAINING["steps"]
+    assert_one_finished_run_per_trial(mlflow_server, spec_path)
+
+
+def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster):
+    """The driver (with its embedded MLflow server) is killed while the second of two trials runs;
+    `hiqc sweep resume` finishes that one from its checkpoint and leaves the first (a short one) alone."""
+    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
+    spec_path = write_spec(tmp_path, "killed-driver", environments=[source], training=KILLABLE_TRAINING,
+                           grid={"steps": [1000, KILLABLE_TRAINING["steps"]]}, max_concurrent_trials=1)
+    sweep = load_spec(spec_path)
+    first, second = sweep.trials
+    store = f"sqlite:///{sweep.directory / 'mlflow' / 'mlflow.db'}"
+    log = tmp_path / "driver.log"
+    with log.open("w") as out:
+        driver = subprocess.Popen([str(BIN / "hiqc"), "sweep", "run", str(spec_path), "--address", cluster["gcs"]],
+                                  env=cluster["env"], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        # While the sweep runs, its runs are read through its server (the SQLite file's one writer).
+        server = wait_for(lambda: re.search(r"^MLflow: (http://\S+)", log.read_text(), re.MULTILINE), SWEEP_TIMEOUT_S,
+                          "the embedded MLflow server").group(1)
+        # Three evaluations in, Tune's saved experiment state holds a checkpoint of the second trial.
+        wait_for(lambda: eval_step_reached(server, "killed-driver", 3000, second.run_name), SWEEP_TIMEOUT_S,
+                 "the second trial's step 3000")
+        driver.kill()
+        driver.wait()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+    # The embedded server went with its driver.
+    wait_for(lambda: not processes_mentioning(str(sweep.directory / "mlflow")), 60, "the embedded MLflow server to stop")
+    before = {run.info.run_name: run for run in runs_of(store, "killed-driver")}
+    assert before[first.run_name].info.status == "FINISHED" and before[second.run_name].info.status == "RUNNING"
+    first_history = steps(store, before[first.run_name].info.run_id, "train/total_loss")
+
+    result = hiqc("sweep", "resume", "killed-driver", "--storage", str(tmp_path / "sweeps"), "--address", cluster["gcs"],
+                  env=cluster["env"])
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-6000:]
+    assert 1000 <= resumed_step(output, second.key) < KILLABLE_TRAINING["steps"]
+    assert f"({first.key}): resuming" not in output
+    by_key = assert_one_finished_run_per_trial(store, spec_path)
+    assert by_key[first.key].info.end_time == before[first.run_name].info.end_time
+    assert steps(store, by_key[first.key].info.run_id, "train/total_loss") == first_history
+    assert processes_mentioning(str(sweep.directory)) == []
