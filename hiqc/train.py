@@ -9,6 +9,7 @@ callbacks and knows nothing of Ray or MLflow.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -197,6 +198,46 @@ class MetricsLog:
             f.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
 
 
+class Evaluations:
+    """The evaluations of a trial's seeds, recorded in the training thread in the order they were asked
+    for. In the foreground each runs at once; in the background one worker thread runs them on a copy
+    of the parameters while training goes on (the envs step on other cores, or in worker processes)."""
+
+    def __init__(self, evaluator, progress: bool, background: bool):
+        self.evaluator = evaluator
+        self.progress = progress
+        self.executor = concurrent.futures.ThreadPoolExecutor(1, "hiqc-eval") if background else None
+        self.pending: list[tuple[SeedRun, int, concurrent.futures.Future]] = []
+
+    def submit(self, run: SeedRun, step: int, params) -> None:
+        if self.executor is None:
+            self.record(run, step, self.evaluator.evaluate(params, step, seed=run.seed))
+            return
+        # A copy: the next update donates (overwrites) the state's buffers.
+        params = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, params))
+        self.pending.append((run, step, self.executor.submit(self.evaluator.evaluate, params, step, seed=run.seed)))
+
+    def is_pending(self, run: SeedRun, step: int) -> bool:
+        return any(r is run and s == step for r, s, _ in self.pending)
+
+    def collect(self, before: float = 0) -> None:
+        """Record the finished evaluations, waiting first for every one of a step below `before`."""
+        while self.pending and (self.pending[0][1] < before or self.pending[0][2].done()):
+            run, step, future = self.pending.pop(0)
+            self.record(run, step, future.result())
+
+    def record(self, run: SeedRun, step: int, results: dict) -> None:
+        run.last_eval = results
+        run.log.write(step, "eval", results)
+        run.callbacks.on_eval(step, results)
+        if self.progress:
+            print(f"[eval] seed {run.seed} step {step}: " + ", ".join(f"{k} {v:.2f}" for k, v in results.items()), flush=True)
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+
+
 def train(
     config: dict,
     out_dir: str | Path,
@@ -205,14 +246,16 @@ def train(
     arrays: tuple[dict, dict] | None = None,
     *,
     eval_workers: int = 0,
+    eval_in_background: bool = False,
 ) -> dict:
     """Train one run to `config['steps']`, resuming from `out_dir`'s checkpoint when there is one.
 
     Returns the last evaluation's results ({task: success, 'overall': success}). `arrays` are the
-    (train, val) host arrays when the caller already loaded them; `eval_workers` as in `Evaluator`.
+    (train, val) host arrays when the caller already loaded them; `eval_workers` and
+    `eval_in_background` as in `train_seeds`.
     """
     return train_seeds(config, [config["seed"]], [out_dir], [callbacks or Callbacks()], progress, arrays,
-                       eval_workers=eval_workers)[0]
+                       eval_workers=eval_workers, eval_in_background=eval_in_background)[0]
 
 
 @dataclasses.dataclass
@@ -226,6 +269,8 @@ class SeedRun:
     step: int
     log: MetricsLog
     last_eval: dict
+    # The restored checkpoint's step still needs its evaluation (it was running when the checkpoint was saved).
+    eval_owed: bool = False
 
 
 def train_seeds(
@@ -237,6 +282,7 @@ def train_seeds(
     arrays: tuple[dict, dict] | None = None,
     *,
     eval_workers: int = 0,
+    eval_in_background: bool = False,
 ) -> list[dict]:
     """Train `config` once per seed in one process: the seeds' train states are stacked on a leading
     axis and advanced by one vmapped update, with the dataset in device memory once.
@@ -248,6 +294,13 @@ def train_seeds(
     train on their own up to the others' step. Any seed's `should_stop` stops all of them. A seed whose
     loss becomes non-finite leaves the group while the others go on; at the end TrainingDiverged names
     it. Returns each seed's last evaluation.
+
+    Evaluation: `eval_workers` > 0 steps the envs in that many worker processes (see `Evaluator`).
+    `eval_in_background` evaluates in a thread while training continues, which pays off when the
+    training runs on an accelerator and the envs on CPU cores it does not need. Results are the same
+    either way (evaluation is seeded); they are recorded (log, `on_eval`) in step order as they
+    finish, before any later checkpoint, and an evaluation still running at its own step's checkpoint
+    is run again from that checkpoint after a restart.
     """
     from hiqc.evaluate import Evaluator
 
@@ -268,23 +321,17 @@ def train_seeds(
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps({**config, "seed": seed}, indent=2, sort_keys=True))
-        state = init_state(agent, seed)
+        state, meta = init_state(agent, seed), {}
         if checkpoint.exists(out_dir / "checkpoint"):
-            state, _ = checkpoint.restore(out_dir / "checkpoint", state)
+            state, meta = checkpoint.restore(out_dir / "checkpoint", state)
         step = int(state.step)
-        runs.append(SeedRun(seed, out_dir, seed_callbacks, state, step, MetricsLog(out_dir / "metrics.jsonl", step), {}))
+        log = MetricsLog(out_dir / "metrics.jsonl", step)
+        runs.append(SeedRun(seed, out_dir, seed_callbacks, state, step, log, {}, eval_owed=bool(meta.get("eval_pending"))))
 
     total, every = config["steps"], config["log_every"]
     updates: dict[tuple[int, bool], Callable] = {}
     validations = {vmapped: make_validation_loss(agent, vmapped) for vmapped in (False, True)}
     diverged: dict[int, TrainingDiverged] = {}
-
-    def run_eval(run: SeedRun, at_step: int, params) -> None:
-        run.last_eval = evaluator.evaluate(params, at_step, seed=run.seed)
-        run.log.write(at_step, "eval", run.last_eval)
-        run.callbacks.on_eval(at_step, run.last_eval)
-        if progress:
-            print(f"[eval] seed {run.seed} step {at_step}: " + ", ".join(f"{k} {v:.2f}" for k, v in run.last_eval.items()), flush=True)
 
     def seed_metrics(values: dict, index: int | None) -> dict:
         return {k: float(v if index is None else v[index]) for k, v in values.items()}
@@ -331,12 +378,15 @@ def train_seeds(
                     state = jax.tree_util.tree_map(lambda leaf: leaf[np.asarray(healthy)], state)
                     if len(group) == 1:
                         state = seed_state(state, 0)
+            evaluations.collect()
             for index, run in enumerate(group):
                 run_state = seed_state(state, index) if len(group) > 1 else state
                 if step % config["eval_every"] == 0 or step == total:
-                    run_eval(run, step, run_state.params)
+                    evaluations.submit(run, step, run_state.params)
                 if step % config["checkpoint_every"] == 0 or step == total:
-                    meta = {"step": step, "method": config["method"], "env": config["env"], "seed": run.seed}
+                    evaluations.collect(before=step)
+                    meta = {"step": step, "method": config["method"], "env": config["env"], "seed": run.seed,
+                            "eval_pending": evaluations.is_pending(run, step)}
                     run.callbacks.on_checkpoint(step, checkpoint.save(run.out_dir / "checkpoint", run_state, meta))
         for index, run in enumerate(group):
             run.state = seed_state(state, index) if len(group) > 1 else state
@@ -344,19 +394,23 @@ def train_seeds(
         return stop
 
     with Evaluator(agent, config["env"], config["eval_episodes"], seed=seeds[0], workers=eval_workers) as evaluator:
-        if config["eval_at_start"]:
+        evaluations = Evaluations(evaluator, progress, eval_in_background)
+        try:
             for run in runs:
-                if run.step == 0:
-                    run_eval(run, 0, run.state.params)
-        while True:
-            active = [run for run in runs if run.seed not in diverged and run.step < total]
-            if not active:
-                break
-            behind = min(run.step for run in active)
-            group = [run for run in active if run.step == behind]
-            until = min([run.step for run in active if run.step > behind] + [total])
-            if train_group(group, until):
-                break
+                if (run.step == 0 and config["eval_at_start"]) or run.eval_owed:
+                    evaluations.submit(run, run.step, run.state.params)
+            while True:
+                active = [run for run in runs if run.seed not in diverged and run.step < total]
+                if not active:
+                    break
+                behind = min(run.step for run in active)
+                group = [run for run in active if run.step == behind]
+                until = min([run.step for run in active if run.step > behind] + [total])
+                if train_group(group, until):
+                    break
+            evaluations.collect(before=math.inf)
+        finally:
+            evaluations.close()
     if diverged:
         if len(seeds) == 1:
             raise diverged[seeds[0]]

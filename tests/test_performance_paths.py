@@ -193,3 +193,37 @@ def test_compilation_cache_directory_and_switch(tmp_path, monkeypatch):
         assert enable_compilation_cache() == tmp_path / "cache"  # a configured directory is kept
     finally:
         jax.config.update("jax_compilation_cache_dir", previous)
+
+
+def test_background_evaluation_records_the_same_results_in_order(tmp_path, pointmaze_arrays):
+    config = run_config()
+    evals = []
+    foreground = train(config, tmp_path / "fg", progress=False, arrays=pointmaze_arrays)
+    background = train(config, tmp_path / "bg", Callbacks(on_eval=lambda step, results: evals.append(step)),
+                       progress=False, arrays=pointmaze_arrays, eval_in_background=True)
+    assert background == foreground and evals == [40, 80]
+    assert history(tmp_path / "bg", "eval") == history(tmp_path / "fg", "eval")
+    assert history(tmp_path / "bg").keys() == history(tmp_path / "fg").keys()
+
+
+def test_an_evaluation_running_at_its_checkpoint_is_run_again_after_a_restart(tmp_path, pointmaze_arrays):
+    from hiqc import checkpoint
+
+    config = run_config()
+    train(config, tmp_path / "straight", progress=False, arrays=pointmaze_arrays)
+    calls = {"n": 0}
+
+    def count(step, metrics):
+        calls["n"] += 1
+
+    # Stop at step 40 (an eval and checkpoint step), then mark that evaluation as unfinished, as when the
+    # process died while it ran in the background.
+    train(config, tmp_path / "resumed", Callbacks(on_metrics=count, should_stop=lambda: calls["n"] >= 2),
+          progress=False, arrays=pointmaze_arrays)
+    ckpt = tmp_path / "resumed" / "checkpoint"
+    state, meta = checkpoint.restore(ckpt, init_state(make_agent(config, 2, 2), 0))
+    checkpoint.save(ckpt, state, {**meta, "eval_pending": True})
+    lines = (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()
+    (tmp_path / "resumed" / "metrics.jsonl").write_text("".join(l + "\n" for l in lines if '"eval"' not in l))
+    train(config, tmp_path / "resumed", progress=False, arrays=pointmaze_arrays)
+    assert history(tmp_path / "resumed", "eval") == history(tmp_path / "straight", "eval")
