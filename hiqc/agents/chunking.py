@@ -52,6 +52,10 @@ class ChunkPolicy:
     def example_inputs(self, observations, conditions) -> tuple:
         if self.kind == "flow":
             return observations, conditions, jnp.zeros((1, self.chunk_dim)), jnp.zeros((1,))
+        return self.gaussian_inputs(observations, conditions)
+
+    @staticmethod
+    def gaussian_inputs(observations, conditions) -> tuple:
         return (observations,) if conditions is None else (observations, conditions)
 
     def errors(self, module, params, key, observations, conditions, chunks):
@@ -59,7 +63,7 @@ class ChunkPolicy:
         if self.kind == "flow":
             field = lambda x, t: module.apply(params, observations, conditions, x, t)
             return flow_matching_errors(field, key, chunks)
-        mean = module.apply(params, *self.example_inputs(observations, conditions))
+        mean = module.apply(params, *self.gaussian_inputs(observations, conditions))
         return -gaussian_log_prob(mean, chunks)
 
     def sample(self, module, params, key, observations, conditions):
@@ -67,7 +71,7 @@ class ChunkPolicy:
         if self.kind == "flow":
             field = lambda x, t: module.apply(params, observations, conditions, x, t)
             return flow_sample(field, key, (observations.shape[0], self.chunk_dim), self.flow_steps)
-        return jnp.clip(module.apply(params, *self.example_inputs(observations, conditions)), -1.0, 1.0)
+        return jnp.clip(module.apply(params, *self.gaussian_inputs(observations, conditions)), -1.0, 1.0)
 
 
 def probability_logit(p):

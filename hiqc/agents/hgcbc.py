@@ -21,24 +21,12 @@ class HGCBC(Hierarchical):
     name = "hgcbc"
 
     @property
-    def chunk_len(self) -> int:
-        return 1
-
-    @property
     def raw_subgoals(self) -> bool:
         return self.config["hierarchy_reading"] == "A"
 
     @property
     def target_networks(self):
         return () if self.raw_subgoals else ("high_value",)
-
-    @property
-    def action_horizon(self):
-        return self.chunk_len
-
-    @property
-    def start_horizon(self):
-        return self.chunk_len
 
     def build_networks(self):
         low_actor = GaussianActor(self.hidden_dims, self.chunk_len * self.action_dim)

@@ -4,7 +4,6 @@
 i + k <= e(i), and each query's k actions run open-loop before the high level is queried again.
 """
 
-from hiqc.agents.checks import require_at_most, require_positive
 from hiqc.agents.hgcbc import HGCBC
 
 
@@ -14,8 +13,7 @@ class HGCBCAC(HGCBC):
     @classmethod
     def check_config(cls, config):
         super().check_config(config)
-        require_positive(config, "chunk_size")
-        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
+        cls.check_chunk_size(config)
 
     @property
     def chunk_len(self):

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.base import Agent
-from hiqc.agents.checks import require_fraction, require_positive
+from hiqc.agents.checks import require_at_most, require_fraction, require_positive
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, GoalRep, awr_weights, gaussian_log_prob, length_normalize, value_ensemble
 
@@ -38,6 +38,25 @@ class Hierarchical(Agent):
     def check_config(cls, config):
         require_positive(config, "subgoal_steps", "rep_dim")
         require_fraction(config, "high_expectile")
+
+    @staticmethod
+    def check_chunk_size(config):
+        """For the chunked low levels: 1 <= k <= c."""
+        require_positive(config, "chunk_size")
+        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
+
+    @property
+    def chunk_len(self) -> int:
+        """Actions per low-level query, executed open-loop (1 unless the low level acts in chunks)."""
+        return 1
+
+    @property
+    def action_horizon(self):
+        return self.chunk_len
+
+    @property
+    def start_horizon(self):
+        return self.chunk_len
 
     def high_networks(self):
         rep = self.config["rep_dim"]

@@ -18,7 +18,7 @@ c // k whole chunks that fit in c steps, through the evaluator's held goals.
 import jax
 import jax.numpy as jnp
 
-from hiqc.agents.checks import require_at_most, require_fraction, require_positive
+from hiqc.agents.checks import require_fraction, require_positive
 from hiqc.agents.chunking import ChunkPolicy
 from hiqc.agents.hierarchy import Hierarchical, window_returns
 from hiqc.nets import ValueHead, expectile_loss, value_ensemble
@@ -31,21 +31,13 @@ class HiQC(Hierarchical):
     @classmethod
     def check_config(cls, config):
         super().check_config(config)
-        require_positive(config, "chunk_size", "flow_steps")
-        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
+        cls.check_chunk_size(config)
+        require_positive(config, "flow_steps")
         require_fraction(config, "low_expectile")
 
     @property
-    def chunk_len(self) -> int:
+    def chunk_len(self):
         return self.config["chunk_size"]
-
-    @property
-    def action_horizon(self):
-        return self.chunk_len
-
-    @property
-    def start_horizon(self):
-        return self.chunk_len
 
     @property
     def policy(self) -> ChunkPolicy:
