@@ -431,3 +431,61 @@ def test_a_chunk_longer_than_the_shortest_trajectory_is_a_one_line_error(capsys,
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "chunk" in err and "shortest trajectory" in err
+
+
+# ----- which networks each term trains (φ only from V_H's loss, OPEN-17) -----
+
+TRAINS = {
+    "qc": {"critic_loss": {"critic"}, "value_loss": {"value"}, "actor_loss": {"actor"}},
+    "dqc": {"chunk_critic_loss": {"chunk_critic"}, "distill_loss": {"critic"}, "value_loss": {"value"}, "actor_loss": {"actor"}},
+    "hgcbcac": {"high_value_loss": {"phi", "high_value"}, "high_actor_loss": {"high_actor"}, "low_actor_loss": {"low_actor"}},
+    "hiqc": {"high_value_loss": {"phi", "high_value"}, "high_actor_loss": {"high_actor"}, "low_value_loss": {"low_value"},
+             "low_critic_loss": {"low_critic"}, "low_actor_loss": {"low_actor"}},
+}
+CHUNK_OVERRIDES = {"qc": {"chunk_size": 3}, "dqc": {"critic_horizon": 3, "policy_horizon": 2},
+                   "hgcbcac": {"subgoal_steps": 4, "chunk_size": 3}, "hiqc": {"subgoal_steps": 4, "chunk_size": 3}}
+
+
+@pytest.mark.parametrize("method", list(TRAINS))
+def test_each_chunked_term_trains_only_its_networks(method):
+    from test_losses_core import largest, term_gradients
+
+    agent = agent_for(method, **CHUNK_OVERRIDES[method])
+    params = init_state(agent, 0).params
+    batch = hand_batch(3 * ACT)
+    grads = term_gradients(agent, params, perturbed_targets(agent, params), batch, list(TRAINS[method]))
+    for term, trained in TRAINS[method].items():
+        reached = {n for n in agent.nets if largest(grads[term][n]) > 0}
+        assert reached == trained, f"{term} sends gradient into {reached}, expected {trained}"
+
+
+# ----- the paper's per-domain values (spec §3.4-3.7, §3.9, §3.10) -----
+
+DOMAIN_IDS = ("pointmaze-large-navigate-v0", "antmaze-large-navigate-v0", "humanoidmaze-giant-navigate-v0",
+              "cube-triple-play-v0", "scene-play-v0", "puzzle-4x6-play-v0")
+PAPER = {
+    "qc": {"chunk_size": (5,) * 6, "backup_quantile": (0.9, 0.9, 0.5, 0.93, 0.9, 0.7),
+           "q_agg": ("mean", "mean", "mean", "min", "mean", "mean"), "discount": (0.999,) * 6},
+    "dqc": {"critic_horizon": (25,) * 6, "policy_horizon": (5, 5, 1, 5, 5, 5),
+            "backup_quantile": (0.9, 0.9, 0.5, 0.93, 0.9, 0.7), "distill_expectile": (0.5, 0.5, 0.8, 0.8, 0.5, 0.5),
+            "q_agg": ("mean", "mean", "mean", "min", "mean", "mean"), "discount": (0.999,) * 6},
+    "hgcbc": {"subgoal_steps": (25, 25, 100, 10, 10, 10), "hierarchy_reading": ("B",) * 6},
+    "hgcbcac": {"subgoal_steps": (25, 25, 100, 10, 10, 10), "chunk_size": (5, 2, 5, 5, 5, 5)},
+    "hiqc": {"subgoal_steps": (25, 25, 100, 10, 10, 10), "chunk_size": (5, 2, 5, 5, 5, 5),
+             "high_expectile": (0.5, 0.5, 0.5, 0.93, 0.9, 0.9), "low_expectile": (0.5, 0.5, 0.5, 0.93, 0.9, 0.9),
+             "low_alpha": (3.0, 3.0, 3.0, 3.0, 1.0, 3.0), "lr": (3e-4, 3e-4, 3e-4, 3e-4, 1e-6, 3e-4),
+             "target_rate": (0.005, 0.005, 0.005, 0.005, 1e-5, 0.005), "high_alpha": (3.0,) * 6,
+             "rep_dim": (10,) * 6, "discount": (0.99,) * 6},
+}
+
+
+@pytest.mark.parametrize("method", list(PAPER))
+def test_registry_has_the_papers_chunked_values_per_domain(method):
+    for index, dataset_id in enumerate(DOMAIN_IDS):
+        config = resolve(method, dataset_id)
+        assert {k: config[k] for k in PAPER[method]} == {k: v[index] for k, v in PAPER[method].items()}, dataset_id
+    config = resolve(method, POINTMAZE)
+    if method in ("qc", "dqc"):
+        assert (config["best_of_n"], config["flow_steps"], config["value_geom_sample"]) == (32, 10, False)
+    if method == "hiqc":
+        assert (config["policy"], config["flow_steps"], config["high_requery"], config["value_geom_sample"]) == ("flow", 10, "chunk", True)
