@@ -20,13 +20,15 @@ import os
 import signal
 from collections.abc import Iterator
 from pathlib import Path
-from urllib.parse import urlsplit, urlunsplit
 
 from hiqc.errors import fail
 
 from orchestration import cluster
-from orchestration.spec import Sweep, load_spec
-from orchestration.tracking import client_for, experiment_id_for, git_commit, redact_uri, settle_runs, sweep_runs
+from orchestration.spec import Sweep, generation_size, load_spec
+from orchestration.tracking import (
+    DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG, client_for, experiment_id_for, git_commit, redact_uri, settle_runs,
+    sweep_runs, without_credentials,
+)
 from orchestration.trainable import TrialNames, TrialRuntime, run_trial
 
 TUNE_DIR = "tune"
@@ -48,11 +50,6 @@ def load_sweep(name: str, storage: Path) -> Sweep:
         fail(f"no sweep named {name!r} in {directory.parent} (no {SPEC_FILE} in {directory}); "
              f"pass --storage if the spec set another storage directory")
     return load_spec(directory / SPEC_FILE, storage=Path(storage).expanduser().absolute())
-
-
-def without_credentials(uri: str) -> str:
-    parts = urlsplit(uri)
-    return urlunsplit(parts._replace(netloc=parts.netloc.rsplit("@", 1)[-1]))
 
 
 def read_json(path: Path) -> dict:
@@ -102,8 +99,6 @@ def generate_datasets(sweep: Sweep) -> None:
     trial reads the same files."""
     from hiqc.data import dataset_paths
     from hiqc.data.generate import generate
-
-    from orchestration.spec import generation_size
 
     for env in sweep.spec.environments:
         directory = sweep.dataset_dir(env)
@@ -173,7 +168,8 @@ def check_mode(sweep: Sweep, mode: str) -> None:
 @contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
     """A SIGTERM (`ray job stop`, a scheduler preempting the driver) stops the sweep as Ctrl-C does: Tune
-    stops the trials and saves its state, and the stopped trials' runs are marked KILLED."""
+    stops the trials and saves its state, and the stopped trials' runs are marked KILLED. Entered after
+    `ray.init`, whose own SIGTERM handler would abort the driver on the spot."""
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: os.kill(os.getpid(), signal.SIGINT))
     try:
         yield
@@ -184,17 +180,13 @@ def sigterm_as_interrupt() -> Iterator[None]:
 def run_sweep(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None = None) -> int:
     """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep.
     Returns 0 when every trial finished, 1 otherwise."""
-    with sigterm_as_interrupt():
-        return run_sweep_trials(sweep, mode, address, tracking_uri, commit)
-
-
-def run_sweep_trials(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None) -> int:
     check_mode(sweep, mode)
     check_datasets(sweep)
     print(f"sweep {sweep.name}: {len(sweep.trials)} trials in {sweep.directory}", flush=True)
     uri = tracking_uri_of(sweep, tracking_uri)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
-    with tracking_server(sweep, uri) as (trial_uri, server), cluster.ray_connection(address) as ray_where:
+    with (tracking_server(sweep, uri) as (trial_uri, server), cluster.ray_connection(address) as ray_where,
+          sigterm_as_interrupt()):
         print(f"running on {ray_where}", flush=True)
         generate_datasets(sweep)
         sweep.directory.mkdir(parents=True, exist_ok=True)
@@ -245,8 +237,6 @@ def trial_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, t
 
 
 def run_state(run) -> str:
-    from orchestration.tracking import DIVERGED_PREFIX, FAILURE_TAG
-
     if run is None or run.info.status == "SCHEDULED":
         return "pending"
     if run.info.status == "FAILED":
@@ -255,8 +245,6 @@ def run_state(run) -> str:
 
 
 def print_states(sweep: Sweep, states: dict[str, tuple[str, object]]) -> None:
-    from orchestration.tracking import EVAL_OVERALL_METRIC, FAILURE_TAG
-
     counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
     print(f"sweep {sweep.name}: " + ", ".join(f"{count} {state}" for state, count in counts.items() if count))
     width = max(len(trial.run_name) for trial in sweep.trials)
@@ -269,13 +257,17 @@ def print_states(sweep: Sweep, states: dict[str, tuple[str, object]]) -> None:
               f"{'' if success is None else f'{success:.3f}':>7}  {failure}")
 
 
+def counted(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
 def print_trial_table(sweep: Sweep) -> None:
     """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials."""
     spec = sweep.spec
     points = len(sweep.trials) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
-    plural = lambda count, word: f"{count} {word}{'' if count == 1 else 's'}"  # noqa: E731
-    print(f"sweep {sweep.name}: {plural(len(sweep.trials), 'trial')} = {plural(len(spec.methods), 'method')} x "
-          f"{plural(len(spec.environments), 'environment')} x {plural(points, 'grid point')} x {plural(len(spec.seeds), 'seed')}")
+    print(f"sweep {sweep.name}: {counted(len(sweep.trials), 'trial')} = {counted(len(spec.methods), 'method')} x "
+          f"{counted(len(spec.environments), 'environment')} x {counted(points, 'grid point')} x "
+          f"{counted(len(spec.seeds), 'seed')}")
     print(f"directory: {sweep.directory}")
     tracking = redact_uri(spec.mlflow.tracking_uri) if spec.mlflow.tracking_uri else (
         f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}")

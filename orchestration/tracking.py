@@ -46,6 +46,12 @@ def redact_uri(uri: str) -> str:
     return urlunsplit(parts._replace(netloc="***@" + parts.netloc.rsplit("@", 1)[1]))
 
 
+def without_credentials(uri: str) -> str:
+    """`uri` with any `user:password@` removed, for recording where a sweep is tracked."""
+    parts = urlsplit(uri)
+    return urlunsplit(parts._replace(netloc=parts.netloc.rsplit("@", 1)[-1]))
+
+
 def client_for(tracking_uri: str):
     from mlflow import MlflowClient
 

@@ -3,7 +3,7 @@
 #   hiqc sweep run sweeps/smoke.yaml
 # It prints where to browse the results (an MLflow server over the sweep's SQLite file).
 name: smoke
-methods: [gcbc, hiql]
+methods: [gcbc, hiql, hiqc]
 environments:
   - id: pointmaze-medium-navigate-v0
     source: generate

@@ -33,7 +33,7 @@ BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parent.parent
 POINTMAZE = "pointmaze-medium-navigate-v0"
 TINY_OVERRIDES = {"hidden_dims": [32, 32], "batch_size": 64}
-TINY_TRAINING = {"steps": 1000, "log_every": 250, "eval_every": 500, "eval_episodes": 1, "checkpoint_every": 500}
+TINY_TRAINING = {"steps": 1000, "log_every": 250, "eval_every": 1000, "eval_episodes": 1, "checkpoint_every": 500}
 # Long enough (an evaluation every 1000 steps) for a test to kill a process between two checkpoints.
 KILLABLE_TRAINING = {"steps": 5000, "log_every": 250, "eval_every": 1000, "eval_episodes": 1, "checkpoint_every": 1000}
 SWEEP_TIMEOUT_S = 400
@@ -241,13 +241,23 @@ def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(tmp_p
     # lr 1e30 makes the loss non-finite within the first log interval.
     spec_path = write_spec(tmp_path, "two-node", environments=[source], grid={"lr": [0.0003, 1.0e30]}, max_failures=2)
     sweep = load_spec(spec_path)
-    result = hiqc("sweep", "run", str(spec_path), "--address", cluster["gcs"], "--tracking-uri", mlflow_server, env=cluster["env"])
+    # Credentials in the tracking URI (this server ignores them) must never be printed, logged or stored.
+    password = secrets.token_hex(8)
+    with_credentials = mlflow_server.replace("http://", f"http://alice:{password}@")
+    result = hiqc("sweep", "run", str(spec_path), "--address", cluster["gcs"], "--tracking-uri", with_credentials,
+                  env=cluster["env"])
     output = result.stdout + result.stderr
     assert result.returncode == 1, output[-6000:]  # not every trial finished
-    assert f"running on Ray cluster at {cluster['gcs']}" in output and cluster["token"] not in output
+    assert f"running on Ray cluster at {cluster['gcs']}" in output
+    assert cluster["token"] not in output and password not in output and "MLflow: http://***@127.0.0.1:" in output
+    for path in sweep.directory.rglob("*"):
+        assert not path.is_file() or password.encode() not in path.read_bytes(), path
+    assert json.loads((sweep.directory / "sweep.json").read_text())["tracking_uri"] == mlflow_server
 
     runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(mlflow_server, "two-node")}
     assert len(runs) == 2
+    for run in runs.values():
+        assert not any(password in value for value in [*run.data.params.values(), *run.data.tags.values()])
     good, diverged = sorted(sweep.trials, key=lambda trial: trial.config["lr"])
     assert runs[good.key].info.status == "FINISHED"
     assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags["hiqc.variant"] == "lr=1e+30"
@@ -313,15 +323,19 @@ def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: s
     return False
 
 
-def resumed_step(output: str, trial_key: str) -> int:
-    found = re.findall(rf"\({trial_key}\): resuming from its checkpoint at step (\d+)", output)
-    assert len(found) == 1, output[-6000:]
-    return int(found[0])
+def resumed_steps(output: str, trial_key: str) -> list[int]:
+    """The steps a trial said it resumed from, in order."""
+    return [int(step) for step in re.findall(rf"\({trial_key}\): resuming from its checkpoint at step (\d+)", output)]
 
 
-def test_killed_trial_worker_resumes_from_its_checkpoint(tmp_path, dataset_dir, cluster, mlflow_server, token_in_env):
+def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_failed(tmp_path, dataset_dir, cluster,
+                                                                                  mlflow_server, token_in_env):
+    """The trial's worker is killed twice: the first time Tune retries it (max_failures 1) from its last
+    checkpoint; the second time the trial fails for good, and `hiqc sweep rerun-failed` finishes it
+    from its last checkpoint. All along, one MLflow run with every step logged once."""
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
-    spec_path = write_spec(tmp_path, "killed-trial", environments=[source], training=KILLABLE_TRAINING, max_failures=1)
+    training = {**KILLABLE_TRAINING, "steps": 6000}
+    spec_path = write_spec(tmp_path, "killed-trial", environments=[source], training=training, max_failures=1)
     (trial,) = load_spec(spec_path).trials
     log = tmp_path / "driver.log"
     with log.open("w") as out:
@@ -330,14 +344,29 @@ def test_killed_trial_worker_resumes_from_its_checkpoint(tmp_path, dataset_dir, 
     try:
         # By the second evaluation, Tune holds the checkpoint of step 1000.
         wait_for(lambda: eval_step_reached(mlflow_server, "killed-trial", 2000), SWEEP_TIMEOUT_S, "the evaluation at step 2000")
-        os.kill(wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker"), signal.SIGKILL)
-        assert driver.wait(SWEEP_TIMEOUT_S) == 0, log.read_text()[-6000:]
+        first_worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker")
+        os.kill(first_worker, signal.SIGKILL)
+        retried = wait_for(lambda: resumed_steps(log.read_text(), trial.key), SWEEP_TIMEOUT_S, "the retry")
+        assert 1000 <= retried[0] < training["steps"]
+        wait_for(lambda: eval_step_reached(mlflow_server, "killed-trial", retried[0] + 2000), SWEEP_TIMEOUT_S,
+                 "two more evaluations")
+        os.kill(wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the retried trial's worker"), signal.SIGKILL)
+        assert driver.wait(SWEEP_TIMEOUT_S) == 1, log.read_text()[-6000:]  # its one retry is used up
     finally:
         if driver.poll() is None:
             driver.kill()
             driver.wait()
-    assert 1000 <= resumed_step(log.read_text(), trial.key) < KILLABLE_TRAINING["steps"]
-    assert_one_finished_run_per_trial(mlflow_server, spec_path)
+    (run,) = runs_of(mlflow_server, "killed-trial")
+    assert run.info.status == "FAILED" and run.data.tags["hiqc.failure"].startswith("errored: "), run.data.tags
+
+    result = hiqc("sweep", "rerun-failed", "killed-trial", "--storage", str(tmp_path / "sweeps"), "--address", cluster["gcs"],
+                  "--tracking-uri", mlflow_server, env=cluster["env"])
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-6000:]
+    (rerun_from,) = resumed_steps(output, trial.key)
+    assert retried[0] < rerun_from < training["steps"]
+    (run,) = assert_one_finished_run_per_trial(mlflow_server, spec_path).values()
+    assert "hiqc.failure" not in run.data.tags
 
 
 def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster):
@@ -376,8 +405,9 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
                   env=cluster["env"])
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
-    assert 1000 <= resumed_step(output, second.key) < KILLABLE_TRAINING["steps"]
-    assert f"({first.key}): resuming" not in output
+    (resumed,) = resumed_steps(output, second.key)
+    assert 1000 <= resumed < KILLABLE_TRAINING["steps"]
+    assert resumed_steps(output, first.key) == []
     by_key = assert_one_finished_run_per_trial(store, spec_path)
     assert by_key[first.key].info.end_time == before[first.run_name].info.end_time
     assert steps(store, by_key[first.key].info.run_id, "train/total_loss") == first_history
