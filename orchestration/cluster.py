@@ -44,11 +44,6 @@ def check_dashboard_address(address: str) -> str:
     return address
 
 
-def first_line(err: BaseException) -> str:
-    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
-    return lines[0] if lines else type(err).__name__
-
-
 @contextlib.contextmanager
 def ray_connection(address: str | None) -> Iterator[str]:
     """Connected to the cluster at `address` (or $RAY_ADDRESS), or to a new local Ray instance;
@@ -65,7 +60,7 @@ def ray_connection(address: str | None) -> Iterator[str]:
             context = ray.init(address="local", dashboard_host=LOOPBACK)
             where = "a local Ray instance" + (f" (dashboard http://{context.dashboard_url})" if context.dashboard_url else "")
     except (ConnectionError, ray.exceptions.AuthenticationError, RuntimeError) as err:
-        fail(f"cannot connect to the Ray cluster at {target}: {first_line(err)}")
+        fail(f"cannot connect to the Ray cluster at {target}: {err}")  # (fail joins its lines into one)
     try:
         yield where
     finally:
@@ -163,4 +158,4 @@ def job_client(address: str):
     try:
         return JobSubmissionClient(address)
     except (ConnectionError, ray.exceptions.AuthenticationError, RuntimeError) as err:
-        fail(f"cannot reach the Ray dashboard at {address}: {first_line(err)}")
+        fail(f"cannot reach the Ray dashboard at {address}: {err}")

@@ -7,6 +7,7 @@ The sweep directory (`<storage>/<name>/`) holds:
 - `sweep.json`: the experiment and where it is tracked (a tracking URI without its credentials, or
   null for the embedded server, with the address of the embedded server last started);
 - `job.json`: a submitted sweep's Ray Job id and dashboard address;
+- `driver.lock`: locked by the driver running the sweep (its pid inside);
 - `mlflow/`: the embedded tracking server's SQLite file and artifacts;
 - `data/`: datasets generated offline for the sweep;
 - `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
@@ -15,6 +16,7 @@ The sweep directory (`<storage>/<name>/`) holds:
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import signal
@@ -36,6 +38,7 @@ MLFLOW_DIR = "mlflow"
 SPEC_FILE = "spec.yaml"
 RECORD_FILE = "sweep.json"
 JOB_FILE = "job.json"
+LOCK_FILE = "driver.lock"
 CHECKPOINTS_KEPT = 2
 GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
 
@@ -177,11 +180,34 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+@contextlib.contextmanager
+def driver_lock(sweep: Sweep) -> Iterator[None]:
+    """Held by the one driver of a sweep: two drivers would run the same trials at once and log the
+    same steps twice. The lock goes with its process, however that ends."""
+    sweep.directory.mkdir(parents=True, exist_ok=True)
+    with (sweep.directory / LOCK_FILE).open("a+") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            fail(f"sweep {sweep.name!r} is being run by another driver (pid {lock.read().strip() or '?'}) in {sweep.directory}")
+        lock.seek(0)
+        lock.truncate()
+        lock.write(str(os.getpid()))
+        lock.flush()
+        yield
+
+
 def run_sweep(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None = None) -> int:
     """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep.
     Returns 0 when every trial finished, 1 otherwise."""
     check_mode(sweep, mode)
     check_datasets(sweep)
+    with driver_lock(sweep):
+        return drive(sweep, mode, address, tracking_uri, commit)
+
+
+def drive(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None) -> int:
     print(f"sweep {sweep.name}: {len(sweep.trials)} trials in {sweep.directory}", flush=True)
     uri = tracking_uri_of(sweep, tracking_uri)
     commit = commit or git_commit(cluster.PROJECT_ROOT)

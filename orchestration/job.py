@@ -35,7 +35,7 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
         fail(f"storage: {storage!r} is relative, and a job's working directory is a temporary copy of the project; "
              f"use an absolute path or one under ~ (the head node's home)")
     client = cluster.job_client(address)
-    entrypoint = f"python -m orchestration.job" + (f" --tracking-uri {shlex.quote(tracking_uri)}" if tracking_uri else "")
+    entrypoint = "python -m orchestration.job" + (f" --tracking-uri {shlex.quote(tracking_uri)}" if tracking_uri else "")
     job_id = client.submit_job(
         entrypoint=entrypoint,
         runtime_env={

@@ -386,6 +386,11 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         # While the sweep runs, its runs are read through its server (the SQLite file's one writer).
         server = wait_for(lambda: re.search(r"^MLflow: (http://\S+)", log.read_text(), re.MULTILINE), SWEEP_TIMEOUT_S,
                           "the embedded MLflow server").group(1)
+        # One driver per sweep: a second one would run the same trials again at the same time.
+        second_driver = hiqc("sweep", "resume", "killed-driver", "--storage", str(tmp_path / "sweeps"),
+                             "--address", cluster["gcs"], env=cluster["env"])
+        assert second_driver.returncode == 2, second_driver.stdout + second_driver.stderr
+        assert f"is being run by another driver (pid {driver.pid})" in second_driver.stderr
         # Three evaluations in, Tune's saved experiment state holds a checkpoint of the second trial.
         wait_for(lambda: eval_step_reached(server, "killed-driver", 3000, second.run_name), SWEEP_TIMEOUT_S,
                  "the second trial's step 3000")
