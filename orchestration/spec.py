@@ -149,18 +149,15 @@ class SweepSpec(StrictModel):
     @field_validator("methods", "seeds")
     @classmethod
     def check_unique(cls, values: list) -> list:
-        for value in values:
-            if values.count(value) > 1:
-                raise ValueError(f"{value!r} is listed twice")
+        if (twice := repeated(values)) is not None:
+            raise ValueError(f"{twice!r} is listed twice")
         return values
 
     @field_validator("environments")
     @classmethod
     def check_unique_ids(cls, environments: list[Environment]) -> list[Environment]:
-        ids = [env.id for env in environments]
-        for env_id in ids:
-            if ids.count(env_id) > 1:
-                raise ValueError(f"{env_id!r} is listed twice")
+        if (twice := repeated([env.id for env in environments])) is not None:
+            raise ValueError(f"{twice!r} is listed twice")
         return environments
 
     @field_validator("grid")
@@ -169,10 +166,8 @@ class SweepSpec(StrictModel):
         for key, values in grid.items():
             if not values:
                 raise ValueError(f"axis {key!r} needs at least one value")
-            labels = [axis_value_label(value) for value in values]
-            for label in labels:
-                if labels.count(label) > 1:
-                    raise ValueError(f"axis {key!r} lists {label} twice")
+            if (twice := repeated([axis_value_label(value) for value in values])) is not None:
+                raise ValueError(f"axis {key!r} lists {twice} twice")
         return grid
 
     @field_validator("seeds_per_trial")
@@ -250,6 +245,16 @@ class Sweep:
             episodes, episode_steps = generation_size(env)
             return self.data_directory / f"{env.id}-{episodes}x{episode_steps}-seed{env.data_seed}"
         return None
+
+
+def repeated(items: list) -> Any:
+    """The first item listed more than once, or None."""
+    seen = set()
+    for item in items:
+        if item in seen:
+            return item
+        seen.add(item)
+    return None
 
 
 def axis_value_label(value: Any) -> str:
