@@ -35,7 +35,6 @@ SHARED: dict[str, Any] = {
     "target_rate": 0.005,
     "discount": 0.99,
     "hidden_dims": [512, 512, 512],
-    "layer_norm": True,
     # value goals (p_cur, p_traj, p_rand), geometric; actor goals (0, 1, 0), uniform
     "value_p_cur": 0.2,
     "value_p_traj": 0.5,
@@ -89,7 +88,7 @@ def by_domain(pointmaze, antmaze, humanoidmaze, cube, scene, puzzle) -> dict[str
     return dict(pointmaze=pointmaze, antmaze=antmaze, humanoidmaze=humanoidmaze, cube=cube, scene=scene, puzzle=puzzle)
 
 
-HIGH_LEVEL = {"subgoal_steps": 25, "rep_dim": 10, "high_alpha": 3.0, "awr_form": "multiply", "goal_rep_input": "state_goal"}
+HIGH_LEVEL = {"subgoal_steps": 25, "rep_dim": 10, "high_alpha": 3.0, "awr_form": "multiply"}
 
 # QC and DQC [P baseline tables; DQC repo]: γ = 0.999 and, per OPEN-25's AUDIT decision, uniform
 # future value goals (geometric is `value_geom_sample: true`); best-of-N acting over flow samples.
@@ -98,7 +97,7 @@ BACKUP_QUANTILE = by_domain(0.9, 0.9, 0.5, 0.93, 0.9, 0.7)
 Q_AGG = by_domain("mean", "mean", "mean", "min", "mean", "mean")  # OPEN-26: mean where DQC's script is silent
 
 # HiQC's high level, shared by HGCBC/HGCBCAC under reading B [P HiQC tables].
-HIERARCHY = {**HIGH_LEVEL, "high_expectile": 0.5, "window_reward": "discounted_sum"}
+HIERARCHY = {**HIGH_LEVEL, "high_expectile": 0.5, "window_reward": "discounted_sum", "goal_rep_input": "state_goal"}
 HIQC_SUBGOAL_STEPS = by_domain(25, 25, 100, 10, 10, 10)
 HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)

@@ -31,7 +31,7 @@ def test_config_prints_resolved_per_domain_values(capsys):
         (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "learning_rate=1"], "unknown config key 'learning_rate'"),
         (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "batch_size=big"], "'batch_size': expected an integer"),
         (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "lr=[1]"], "'lr': expected a number"),
-        (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "layer_norm=3"], "'layer_norm': expected true or false"),
+        (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "eval_at_start=3"], "'eval_at_start': expected true or false"),
         (["config", "--method", "hiql", "--env", "pointmaze-large-navigate-v0", "--set", "subgoal_steps=0"], "'subgoal_steps'"),
         (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "value_p_cur=0.9"], "sum to 1"),
         (["config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "eval_every=7"], "multiple of 'log_every'"),

@@ -46,7 +46,7 @@ def test_trajectory_ends_match_reference():
     np.testing.assert_array_equal(trajectory_ends(arrays["terminals"]), reference_ends(arrays["terminals"]))
 
 
-def draw(config, arrays, horizon=1, narrow=False, seed=0):
+def draw(config, arrays, horizon=0, narrow=False, seed=0):
     data = to_device(arrays, horizon, narrow)
     batch = jax.jit(sample_batch, static_argnums=2)(jax.random.PRNGKey(seed), data, config)
     return data, {k: np.asarray(v) for k, v in batch.items()}
@@ -150,8 +150,10 @@ def test_goal_mixture_matches_exact_distribution(geometric):
     reference = np.random.default_rng(0).multinomial(len(i), expected.ravel()).reshape(expected.shape) / len(i)
     noise = 0.5 * np.abs(reference - expected).sum()
     assert 0.5 * np.abs(empirical - expected).sum() < 1.2 * noise + 0.005
-    # The three marginals, separately: current row, same-trajectory future, and random.
-    assert abs((i == j).mean() - (0.2 + 0.3 * 1 / len(goals))) < 0.005
+    # The goal is the start row itself: p_cur, plus the future goal of a row that is its trajectory's
+    # end (i = e(i)), plus a random goal that happens to be the row.
+    at_end = (ends[starts] == starts).mean()
+    assert abs((i == j).mean() - (0.2 + 0.5 * at_end + 0.3 / len(goals))) < 0.005
 
 
 def test_geometric_mean_offset():
@@ -166,7 +168,7 @@ def test_geometric_mean_offset():
     i, j = rows_of(batch["observations"]), rows_of(batch["value_goals"])
     far = i < rows - 400  # clipping chance below 0.95**398 there
     assert abs((j - i)[far].mean() - 20.0) < 0.3
-    assert ((j - i) >= 1).all()
+    assert ((j - i)[far] >= 1).all()  # strictly in the future (only the end row maps to itself)
 
 
 def test_narrowed_goal_rows_and_clipped_actions():
@@ -206,3 +208,12 @@ def test_corrupt_npz_is_one_line_error(tmp_path):
     path.write_bytes(b"PK\x03\x04 this is not a zip file")
     with pytest.raises(HiqcError, match="not a readable"):
         read_npz(path)
+
+
+def test_one_step_methods_start_from_every_valid_row():
+    arrays, _ = synthetic_arrays()
+    valid = np.nonzero(~arrays["terminals"])[0]
+    np.testing.assert_array_equal(np.asarray(to_device(arrays).start_rows), valid)  # e(i) rows included
+    ends = reference_ends(arrays["terminals"])
+    narrowed = np.asarray(to_device(arrays, start_horizon=3).start_rows)
+    np.testing.assert_array_equal(narrowed, valid[valid + 3 <= ends[valid]])

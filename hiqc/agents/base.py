@@ -69,8 +69,9 @@ class Agent(abc.ABC):
 
     @property
     def start_horizon(self) -> int:
-        """K such that batches start only at rows with i + K <= e(i) (the longest chunk a loss uses)."""
-        return 1
+        """K such that batches start only at rows with i + K <= e(i) (the longest chunk a loss uses);
+        0 for one-step methods, which start from every valid row (e(i) included: s_{e(i)+1} is real)."""
+        return 0
 
     @property
     def narrow_goal_rows(self) -> bool:

@@ -24,12 +24,11 @@ class ContrastiveEncoders(nn.Module):
 
     hidden_dims: Sequence[int]
     latent_dim: int
-    layer_norm: bool = True
 
     @nn.compact
     def __call__(self, observations, actions, goals):
-        phi = MLP(self.hidden_dims, self.latent_dim, self.layer_norm)(jnp.concatenate([observations, actions], -1))
-        psi = MLP(self.hidden_dims, self.latent_dim, self.layer_norm)(goals)
+        phi = MLP(self.hidden_dims, self.latent_dim, layer_norm=True)(jnp.concatenate([observations, actions], -1))
+        psi = MLP(self.hidden_dims, self.latent_dim, layer_norm=True)(goals)
         return phi, psi
 
 
@@ -38,7 +37,7 @@ class CRL(Agent):
 
     def build_networks(self):
         c = self.config
-        encoders = ensemble(ContrastiveEncoders, 2)(self.hidden_dims, c["latent_dim"], c["layer_norm"])
+        encoders = ensemble(ContrastiveEncoders, 2)(self.hidden_dims, c["latent_dim"])
         return {"critic": encoders, "actor": GaussianActor(self.hidden_dims, self.action_dim)}
 
     def example_inputs(self):

@@ -19,10 +19,9 @@ class GCIQL(Agent):
     target_networks = ("critic",)
 
     def build_networks(self):
-        ln = self.config["layer_norm"]
         return {
-            "value": ValueHead(self.hidden_dims, ln),
-            "critic": value_ensemble(self.hidden_dims, layer_norm=ln),
+            "value": ValueHead(self.hidden_dims),
+            "critic": value_ensemble(self.hidden_dims),
             "actor": GaussianActor(self.hidden_dims, self.action_dim),
         }
 

@@ -113,15 +113,15 @@ def shortest_episode_rows(arrays: dict[str, np.ndarray]) -> int:
     return int(np.diff(np.concatenate([[-1], terminal_locs])).min())
 
 
-def to_device(arrays: dict[str, np.ndarray], start_horizon: int = 1, narrow_goals: bool = False) -> Dataset:
+def to_device(arrays: dict[str, np.ndarray], start_horizon: int = 0, narrow_goals: bool = False) -> Dataset:
     """Build the device dataset.
 
     start_horizon K: start rows satisfy i + K <= e(i), so a chunk a_i..a_{i+K-1} and its K-step next
-    state s_{i+K} lie inside the trajectory (K = 1 keeps every valid row). narrow_goals: random goals
+    state s_{i+K} lie inside the trajectory (the spec's rule for chunks; K = 0 keeps every valid row). narrow_goals: random goals
     are drawn from the same narrowed rows (DQC's rule) instead of from all valid rows.
     """
-    if start_horizon < 1:
-        fail(f"start_horizon must be >= 1, got {start_horizon}")
+    if start_horizon < 0:
+        fail(f"start_horizon must be >= 0, got {start_horizon}")
     terminals = arrays["terminals"]
     traj_end = trajectory_ends(terminals)
     rows = np.arange(len(terminals))
