@@ -95,15 +95,20 @@ def run_trial(config: dict, runtime: TrialRuntime) -> None:
     def on_checkpoint(step: int, path: Path) -> None:
         tune.report(dict(latest), checkpoint=tune.Checkpoint.from_directory(str(path.parent)))
 
-    with tempfile.TemporaryDirectory(prefix=f"hiqc-trial-{trial.key}-") as out_dir:
-        restore_tune_checkpoint(trial, Path(out_dir) / "checkpoint")
-        try:
-            train(trial.config, out_dir, Callbacks(on_metrics, on_eval, on_checkpoint), progress=False)
-        except TrainingDiverged as err:
-            run.fail(DIVERGED_PREFIX + str(err))
-            print(f"trial {trial.run_name} ({trial.key}) diverged: {err}", flush=True)
-            return
-        except Exception as err:
-            run.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
-            raise
+    # The run directory is scratch (Tune keeps the checkpoints, MLflow the metrics). One per trial key:
+    # an attempt killed before it could clean up leaves it to the trial's next attempt to clear.
+    out_dir = Path(tempfile.gettempdir()) / "hiqc-trials" / trial.key
+    shutil.rmtree(out_dir, ignore_errors=True)
+    try:
+        restore_tune_checkpoint(trial, out_dir / "checkpoint")
+        train(trial.config, out_dir, Callbacks(on_metrics, on_eval, on_checkpoint), progress=False)
+    except TrainingDiverged as err:
+        run.fail(DIVERGED_PREFIX + str(err))
+        print(f"trial {trial.run_name} ({trial.key}) diverged: {err}", flush=True)
+        return
+    except Exception as err:
+        run.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
+        raise
+    finally:
+        shutil.rmtree(out_dir, ignore_errors=True)
     run.finish()

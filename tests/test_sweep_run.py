@@ -323,6 +323,11 @@ def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: s
     return False
 
 
+def scratch_dir(trial_key: str) -> Path:
+    """Where a trial's worker keeps its run directory while it trains."""
+    return Path(tempfile.gettempdir()) / "hiqc-trials" / trial_key
+
+
 def resumed_steps(output: str, trial_key: str) -> list[int]:
     """The steps a trial said it resumed from, in order."""
     return [int(step) for step in re.findall(rf"\({trial_key}\): resuming from its checkpoint at step (\d+)", output)]
@@ -367,6 +372,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     assert retried[0] < rerun_from < training["steps"]
     (run,) = assert_one_finished_run_per_trial(mlflow_server, spec_path).values()
     assert "hiqc.failure" not in run.data.tags
+    assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
 
 
 def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster):
@@ -417,3 +423,4 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
     assert by_key[first.key].info.end_time == before[first.run_name].info.end_time
     assert steps(store, by_key[first.key].info.run_id, "train/total_loss") == first_history
     assert processes_mentioning(str(sweep.directory)) == []
+    assert not any(scratch_dir(trial.key).exists() for trial in sweep.trials)
