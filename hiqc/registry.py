@@ -256,13 +256,15 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """`key=value` strings (values in YAML/JSON syntax: 3, 0.5, true, [256, 256], flow) into a dict."""
     import yaml
 
+    from hiqc import yaml_safe
+
     overrides = {}
     for pair in pairs:
         if "=" not in pair:
             fail(f"--set {pair!r}: expected key=value")
         key, text = pair.split("=", 1)
         try:
-            overrides[key.strip()] = yaml.safe_load(text) if text.strip() else ""
+            overrides[key.strip()] = yaml_safe.load(text) if text.strip() else ""
         except yaml.YAMLError:
             fail(f"--set {key}: cannot parse value {text!r}")
     return overrides

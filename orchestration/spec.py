@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt, ValidationError, ValidationInfo, field_validator, model_validator
 
+from hiqc import yaml_safe
 from hiqc.errors import HiqcError, fail
 
 DEFAULT_STORAGE = "~/hiqc-sweeps"
@@ -293,7 +294,7 @@ def load_spec(path: str | Path, storage: Path | None = None) -> Sweep:
 def parse_spec(text: str, source: str, storage: Path | None = None) -> Sweep:
     """Validate spec YAML `text` (`source` names it in messages) and expand it into trials."""
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml_safe.load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -74,3 +74,8 @@ def test_train_end_to_end_prints_success_and_writes_outputs(capsys, tmp_path, po
     assert (out_dir / "checkpoint" / "checkpoint.msgpack").exists()
     kinds = [json.loads(line)["kind"] for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
     assert kinds == ["train", "eval"]
+
+
+def test_exponent_floats_parse_as_numbers(capsys):
+    code, out, _ = run(capsys, "config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "lr=3e-4")
+    assert code == 0 and json.loads(out)["lr"] == 3e-4

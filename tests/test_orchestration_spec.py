@@ -183,3 +183,9 @@ def test_repository_sweeps_validate(name):
         axis = "chunk_size" if name.endswith("chunk") else "subgoal_steps"
         assert {trial.env for trial in sweep.trials} == {"scene-play-v0"}
         assert all(set(trial.axes) == {axis} for trial in sweep.trials)
+
+
+def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
+    text = yaml.safe_dump({"storage": str(tmp_path / "sweeps"), **VALID}) + "overrides:\n  lr: 3e-4\n"
+    sweep = load_spec(write_spec(tmp_path, text))
+    assert {trial.config["lr"] for trial in sweep.trials} == {3e-4}
