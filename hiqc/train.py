@@ -42,7 +42,12 @@ class TrainState:
 
 
 class TrainingDiverged(RuntimeError):
-    """A loss became NaN or infinite; retrying the same trial would diverge again."""
+    """A loss became NaN or infinite; retrying the same trial would diverge again. From `train_seeds`,
+    `by_seed` holds each diverged seed's own error, for a caller that records every seed apart."""
+
+    def __init__(self, message: str, by_seed: dict[int, "TrainingDiverged"] | None = None):
+        super().__init__(message)
+        self.by_seed = by_seed or {}
 
 
 def make_agent(config: dict, obs_dim: int, action_dim: int) -> Agent:
@@ -412,7 +417,7 @@ def train_seeds(
         finally:
             evaluations.close()
     if diverged:
-        if len(seeds) == 1:
-            raise diverged[seeds[0]]
-        raise TrainingDiverged("; ".join(f"seed {seed}: {error}" for seed, error in sorted(diverged.items())))
+        message = str(diverged[seeds[0]]) if len(seeds) == 1 else "; ".join(
+            f"seed {seed}: {error}" for seed, error in sorted(diverged.items()))
+        raise TrainingDiverged(message, by_seed=diverged)
     return [run.last_eval for run in runs]

@@ -140,10 +140,10 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str):
         # errored for good run again (from their last checkpoints) only when asked to.
         return tune.Tuner.restore(str(experiment), trainable, resume_unfinished=True,
                                   resume_errored=mode == "rerun-failed")
-    names = TrialNames(list(sweep.trials))
+    names = TrialNames(sweep.groups)
     return tune.Tuner(
         trainable,
-        param_space={"trial_key": tune.grid_search([trial.key for trial in sweep.trials])},
+        param_space={"group_key": tune.grid_search([group.key for group in sweep.groups])},
         tune_config=tune.TuneConfig(
             max_concurrent_trials=sweep.spec.max_concurrent_trials,
             reuse_actors=False,
@@ -208,7 +208,8 @@ def run_sweep(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | 
 
 
 def drive(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None) -> int:
-    print(f"sweep {sweep.name}: {len(sweep.trials)} trials in {sweep.directory}", flush=True)
+    print(f"sweep {sweep.name}: {counted(len(sweep.groups), 'trial')} ({counted(len(sweep.trials), 'run')}) "
+          f"in {sweep.directory}", flush=True)
     uri = tracking_uri_of(sweep, tracking_uri)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
     with (tracking_server(sweep, uri) as (trial_uri, server), cluster.ray_connection(address) as ray_where,
@@ -227,13 +228,15 @@ def drive(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None
         client = client_for(trial_uri)
         experiment_id = experiment_id_for(client, sweep.experiment)
         runtime = TrialRuntime(
-            trials={trial.key: trial for trial in sweep.trials}, tracking_uri=trial_uri, experiment_id=experiment_id,
+            groups={group.key: group for group in sweep.groups}, tracking_uri=trial_uri, experiment_id=experiment_id,
             spec_text=sweep.text, commit=commit, gpu_fraction=sweep.spec.resources.gpu,
         )
         errors: dict[str, str] = {}
         try:
             results = make_tuner(sweep, runtime, mode).fit()
-            errors = {result.config["trial_key"]: error_reason(result.error) for result in results if result.error}
+            # A trial that errored for good fails the runs of all its seeds.
+            errors = {trial.key: error_reason(result.error) for result in results if result.error
+                      for trial in runtime.groups[result.config["group_key"]].trials}
         finally:
             settle_runs(client, experiment_id, sweep.name, errors)
         states = trial_states(sweep, client, experiment_id)
@@ -257,7 +260,7 @@ def error_reason(error: BaseException) -> str:
 
 
 def trial_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, tuple[str, object]]:
-    """Each trial's state and MLflow run (None before it started), by trial key."""
+    """Each seed's trial state and MLflow run (None before it started), by trial key."""
     runs = sweep_runs(client, experiment_id, sweep.name) if experiment_id else {}
     return {trial.key: (run_state(runs.get(trial.key)), runs.get(trial.key)) for trial in sweep.trials}
 
@@ -274,7 +277,7 @@ def print_states(sweep: Sweep, states: dict[str, tuple[str, object]]) -> None:
     counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
     print(f"sweep {sweep.name}: " + ", ".join(f"{count} {state}" for state, count in counts.items() if count))
     width = max(len(trial.run_name) for trial in sweep.trials)
-    print(f"  {'state':<9} {'trial':<{width}} {'key':<16} {'success':>7}  failure")
+    print(f"  {'state':<9} {'run':<{width}} {'key':<16} {'success':>7}  failure")
     for trial in sweep.trials:
         state, run = states[trial.key]
         success = run.data.metrics.get(EVAL_OVERALL_METRIC) if run else None
@@ -288,23 +291,27 @@ def counted(count: int, noun: str) -> str:
 
 
 def print_trial_table(sweep: Sweep) -> None:
-    """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials."""
+    """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials and
+    the runs (seeds) each trains."""
     spec = sweep.spec
     points = len(sweep.trials) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
-    print(f"sweep {sweep.name}: {counted(len(sweep.trials), 'trial')} = {counted(len(spec.methods), 'method')} x "
+    sizes = {len(group.trials) for group in sweep.groups}
+    per_trial = counted(max(sizes), "seed") if len(sizes) == 1 else f"up to {counted(max(sizes), 'seed')}"
+    print(f"sweep {sweep.name}: {counted(len(sweep.trials), 'run')} = {counted(len(spec.methods), 'method')} x "
           f"{counted(len(spec.environments), 'environment')} x {counted(points, 'grid point')} x "
-          f"{counted(len(spec.seeds), 'seed')}")
+          f"{counted(len(spec.seeds), 'seed')}, in {counted(len(sweep.groups), 'trial')} of {per_trial}")
     print(f"directory: {sweep.directory}")
     tracking = redact_uri(spec.mlflow.tracking_uri) if spec.mlflow.tracking_uri else (
         f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
     print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
-    print(f"each trial: {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU; "
+    print(f"each trial (its seeds in one process): {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU; "
           f"at most {spec.max_concurrent_trials or 'as many as fit'} at once; retried up to {spec.max_failures} times")
     width = max(len(trial.run_name) for trial in sweep.trials)
-    print(f"  {'#':>4}  {'key':<16}  {'trial':<{width}}  overrides")
-    for index, trial in enumerate(sweep.trials):
-        overrides = json.dumps(trial.overrides, sort_keys=True)
-        print(f"  {index:>4}  {trial.key:<16}  {trial.run_name:<{width}}  {overrides}")
+    print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
+    for index, group in enumerate(sweep.groups):
+        for trial in group.trials:
+            overrides = json.dumps(trial.overrides, sort_keys=True)
+            print(f"  {index:>5}  {trial.key:<16}  {trial.run_name:<{width}}  {overrides}")
 
 
 def show_status(sweep: Sweep, tracking_uri: str | None) -> int:

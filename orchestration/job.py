@@ -18,7 +18,7 @@ from pathlib import Path
 from hiqc.errors import HiqcError, fail
 
 from orchestration import cluster
-from orchestration.driver import JOB_FILE, SPEC_FILE, run_sweep, write_json
+from orchestration.driver import JOB_FILE, SPEC_FILE, counted, run_sweep, write_json
 from orchestration.spec import Sweep, has_credentials, parse_spec
 from orchestration.tracking import git_commit
 
@@ -48,7 +48,8 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
     (sweep.directory / SPEC_FILE).write_text(sweep.text)
     write_json(sweep.directory / JOB_FILE, {"job_id": job_id, "address": address})
     print(job_id)
-    print(f"submitted sweep {sweep.name} ({len(sweep.trials)} trials) to {address} as job {job_id}")
+    print(f"submitted sweep {sweep.name} ({counted(len(sweep.groups), 'trial')}, {counted(len(sweep.trials), 'run')}) "
+          f"to {address} as job {job_id}")
     print(f"follow it: ray job logs --follow {job_id} --address {address}")
     print(f"its trials: hiqc sweep status {sweep.name} --storage {sweep.directory.parent}")
     return 0

@@ -1,8 +1,10 @@
 """Sweep specs: the YAML schema, its validation, and its expansion into trials.
 
 A spec names methods, environments (OGBench dataset ids with where their data comes from), seeds,
-overrides (global, per method, per environment) and grid axes. Expanding it gives one `Trial` per
-(method, environment, grid point, seed). Every trial's config is resolved through
+overrides (global, per method, per environment) and grid axes. Expanding it gives one `Trial` (one
+MLflow run) per (method, environment, grid point, seed), and groups the seeds of each (method,
+environment, grid point) into `TrialGroup`s of up to `seeds_per_trial`: one Ray Tune trial each,
+training its seeds together. Every trial's config is resolved through
 `hiqc.registry.resolve` here, so an unknown override key or a bad value fails before anything starts.
 Every problem is one `HiqcError` line naming the field path (`environments[1].episodes`) and what is
 allowed.
@@ -128,6 +130,7 @@ class SweepSpec(StrictModel):
     methods: list[str] = Field(min_length=1)
     environments: list[Environment] = Field(min_length=1)
     seeds: list[NonNegativeInt] = Field(min_length=1)
+    # Seeds trained together in one Tune trial (vmapped in one process), in the order of `seeds`.
     seeds_per_trial: int = Field(1, ge=1)
     overrides: dict[str, Any] = {}
     method_overrides: dict[str, dict[str, Any]] = {}
@@ -171,15 +174,6 @@ class SweepSpec(StrictModel):
                 raise ValueError(f"axis {key!r} lists {twice} twice")
         return grid
 
-    @field_validator("seeds_per_trial")
-    @classmethod
-    def check_seeds_per_trial(cls, value: int) -> int:
-        # Room for vmapped seeds: until the trainable trains several seeds in one process, anything but
-        # 1 would silently run fewer seeds than asked for.
-        if value != 1:
-            raise ValueError("only 1 is supported for now: a sweep trial trains one seed")
-        return value
-
     @field_validator("method_overrides")
     @classmethod
     def check_method_overrides(cls, method_overrides: dict[str, dict[str, Any]], info: ValidationInfo) -> dict:
@@ -192,7 +186,8 @@ class SweepSpec(StrictModel):
 
 @dataclasses.dataclass(frozen=True)
 class Trial:
-    """One training run of a sweep: its identity, its resolved config and its MLflow names."""
+    """One seed's training run of a sweep (one MLflow run): its identity, its resolved config and its
+    MLflow names. The same whatever `seeds_per_trial` is."""
 
     sweep: str
     method: str
@@ -213,8 +208,34 @@ class Trial:
 
     @property
     def run_name(self) -> str:
-        name = f"{self.method}/{self.env}/s{self.seed}"
-        return f"{name}/{self.variant}" if self.axes else name
+        return run_name_of(self, [self.seed])
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialGroup:
+    """The trials one Ray Tune trial trains together: seeds of one method, env and set of overrides,
+    which differ in nothing but their seed."""
+
+    trials: tuple[Trial, ...]
+
+    @property
+    def key(self) -> str:
+        """Its first trial's key: unique among the sweep's groups, since every trial is in one group."""
+        return self.trials[0].key
+
+    @property
+    def seeds(self) -> list[int]:
+        return [trial.seed for trial in self.trials]
+
+    @property
+    def name(self) -> str:
+        return run_name_of(self.trials[0], self.seeds)
+
+
+def run_name_of(trial: Trial, seeds: list[int]) -> str:
+    """`<method>/<env>/s<seeds>[/<variant>]`: the run name of `trial` with its seed, or of its group."""
+    name = f"{trial.method}/{trial.env}/s{','.join(str(seed) for seed in seeds)}"
+    return f"{name}/{trial.variant}" if trial.axes else name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,11 +245,16 @@ class Sweep:
     spec: SweepSpec
     text: str  # the YAML as written, logged with every trial
     directory: Path  # <storage>/<name>, absolute
-    trials: tuple[Trial, ...]
+    groups: tuple[TrialGroup, ...]  # one Tune trial each
 
     @property
     def name(self) -> str:
         return self.spec.name
+
+    @property
+    def trials(self) -> tuple[Trial, ...]:
+        """Every seed's trial (MLflow run), group by group."""
+        return tuple(trial for group in self.groups for trial in group.trials)
 
     @property
     def experiment(self) -> str:
@@ -385,9 +411,9 @@ def expand(spec: SweepSpec, text: str, storage: Path | None = None) -> Sweep:
                 fail(f"{path}.{key}: set through the spec's {RESERVED_KEYS[key]!r}, not as an override")
 
     directory = Path(storage or spec.storage).expanduser().absolute() / spec.name
-    sweep = Sweep(spec=spec, text=text, directory=directory, trials=())
+    sweep = Sweep(spec=spec, text=text, directory=directory, groups=())
     grid_points = [dict(zip(spec.grid, values)) for values in itertools.product(*spec.grid.values())]
-    trials = []
+    groups = []
     for method in spec.methods:
         for env_index, env in enumerate(spec.environments):
             for point in grid_points:
@@ -403,14 +429,18 @@ def expand(spec: SweepSpec, text: str, storage: Path | None = None) -> Sweep:
                 # spellings of the same config give the same trial key.
                 overrides = {key: config[key] for key in sorted(overrides)}
                 dataset_dir = sweep.dataset_dir(env)
-                for seed in spec.seeds:
-                    trial_config = {**config, "seed": seed, "dataset_dir": str(dataset_dir) if dataset_dir else None}
-                    trials.append(Trial(
+                trials = [
+                    Trial(
                         sweep=spec.name, method=method, env=env.id, seed=seed, overrides=overrides,
-                        axes={key: config[key] for key in point}, config=trial_config,
+                        axes={key: config[key] for key in point},
+                        config={**config, "seed": seed, "dataset_dir": str(dataset_dir) if dataset_dir else None},
                         key=trial_key(spec.name, method, env.id, seed, overrides),
-                    ))
-    return dataclasses.replace(sweep, trials=tuple(trials))
+                    )
+                    for seed in spec.seeds
+                ]
+                size = spec.seeds_per_trial
+                groups.extend(TrialGroup(tuple(trials[start:start + size])) for start in range(0, len(trials), size))
+    return dataclasses.replace(sweep, groups=tuple(groups))
 
 
 def check_method(method: str, path: str) -> None:

@@ -1,10 +1,13 @@
-"""The Ray Tune function trainable: one trial is one `hiqc.train.train` call, tracked in its MLflow run.
+"""The Ray Tune function trainable: one trial trains a group of seeds (the spec's `seeds_per_trial`) with
+one `hiqc.train.train_seeds` call, each seed tracked in its own MLflow run.
 
 Each trial runs in a fresh worker process (the Tuner does not reuse actors), so the JAX memory fraction
-set here applies before JAX initializes its backend. A retried or resumed trial gets its last Tune
-checkpoint copied into the run directory, where `train` resumes from it. A diverged trial (a loss went
-NaN) ends its run as FAILED and returns normally: retrying it would diverge again. Any other error is
-re-raised, and Tune retries the trial up to the spec's `max_failures`.
+set here applies before JAX initializes its backend. Every seed trains in its own run directory,
+`<trial key>/` in the trial's scratch directory, and a Tune checkpoint is that whole scratch directory:
+a retried or resumed trial gets its last one copied back, and every seed resumes from its own
+checkpoint. A seed whose loss goes NaN ends its run as FAILED (diverged) while the others train on, and
+the trial returns normally: retrying it would diverge again. Any other error ends the runs of all its
+seeds as FAILED and is re-raised, and Tune retries the trial up to the spec's `max_failures`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from orchestration.spec import Trial
+from orchestration.spec import Trial, TrialGroup
 from orchestration.tracking import DIVERGED_PREFIX, ERRORED_PREFIX, TrialRun, client_for
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.
@@ -25,11 +28,11 @@ GPU_MEMORY_HEADROOM = 0.9
 
 @dataclasses.dataclass(frozen=True)
 class TrialRuntime:
-    """What every trial of one sweep invocation needs besides its key. It reaches the trials through
+    """What every trial of one sweep invocation needs besides its group key. It reaches the trials through
     `tune.with_parameters` (Ray's object store), not the Tune state on disk: the tracking URI may hold
     credentials, and a resumed sweep may track to a new server address."""
 
-    trials: dict[str, Trial]  # by trial key
+    groups: dict[str, TrialGroup]  # by group key
     tracking_uri: str
     experiment_id: str
     spec_text: str
@@ -38,18 +41,29 @@ class TrialRuntime:
 
 
 class TrialNames:
-    """Tune's names for the trials (its tables, its directories), from their keys: the search space
+    """Tune's names for the trials (its tables, its directories), from their group keys: the search space
     holds only the keys. Pickled into the Tune state, so it holds nothing secret."""
 
-    def __init__(self, trials: list[Trial]):
-        self.run_names = {trial.key: trial.run_name for trial in trials}
+    def __init__(self, groups: tuple[TrialGroup, ...]):
+        self.names = {group.key: group.name for group in groups}
 
     def trial_name(self, tune_trial) -> str:
-        return self.run_names[tune_trial.config["trial_key"]]
+        return self.names[tune_trial.config["group_key"]]
 
     def dirname(self, tune_trial) -> str:
-        key = tune_trial.config["trial_key"]
-        return f"{self.run_names[key].replace('/', '_')}_{key[:8]}"
+        key = tune_trial.config["group_key"]
+        return f"{self.names[key].replace('/', '_')}_{key[:8]}"
+
+
+@dataclasses.dataclass
+class SeedProgress:
+    """One seed of a trial while it trains: its MLflow run and how far it got in this attempt."""
+
+    trial: Trial
+    run: TrialRun
+    trained_to: int = -1  # the step of its last metrics
+    saved_at: int = -1  # the step of its last checkpoint
+    latest: dict[str, float] = dataclasses.field(default_factory=dict)  # for Tune's tables
 
 
 def limit_gpu_memory(gpu_fraction: float) -> None:
@@ -57,58 +71,100 @@ def limit_gpu_memory(gpu_fraction: float) -> None:
         os.environ["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{GPU_MEMORY_HEADROOM * gpu_fraction:.3f}"
 
 
-def restore_tune_checkpoint(trial: Trial, checkpoint_dir: Path) -> None:
-    """Copy the trial's last Tune checkpoint (if any) to where `hiqc.train.train` resumes from."""
+def restore_tune_checkpoint(directory: Path, trials: list[Trial]) -> None:
+    """Copy the trial's last Tune checkpoint (if any) to its scratch `directory`, where each seed's run
+    directory holds the checkpoint `hiqc.train.train_seeds` resumes it from."""
     from ray import tune
 
     checkpoint = tune.get_checkpoint()
     if checkpoint is None:
         return
-    with checkpoint.as_directory() as directory:
-        shutil.copytree(directory, checkpoint_dir)
-    # checkpoint.json is the meta that hiqc.train saves beside the state.
-    step = json.loads((checkpoint_dir / "checkpoint.json").read_text())["step"]
-    print(f"trial {trial.run_name} ({trial.key}): resuming from its checkpoint at step {step}", flush=True)
+    with checkpoint.as_directory() as saved:
+        shutil.copytree(saved, directory)
+    for trial in trials:
+        # checkpoint.json is the meta that hiqc.train saves beside the state; a seed that diverged
+        # before its first checkpoint has none.
+        meta = directory / trial.key / "checkpoint" / "checkpoint.json"
+        if meta.is_file():
+            step = json.loads(meta.read_text())["step"]
+            print(f"trial {trial.run_name} ({trial.key}): resuming from its checkpoint at step {step}", flush=True)
+
+
+def seed_callbacks(seed: SeedProgress, seeds: list[SeedProgress], directory: Path):
+    """The callbacks of one seed: its metrics to its own run; the trial's Tune checkpoint (`directory`,
+    every seed's) once per checkpoint step, when the last of the seeds that trained to that step has
+    saved its own (a diverged seed trains no further; a seed restored behind the others catches up
+    alone first)."""
+    from ray import tune
+
+    from hiqc.train import Callbacks
+
+    def on_metrics(step: int, metrics: dict) -> None:
+        seed.run.log_train(step, metrics)
+        seed.trained_to = step
+        seed.latest["total_loss"] = metrics["train/total_loss"]
+
+    def on_eval(step: int, results: dict) -> None:
+        seed.run.log_eval(step, results)
+        seed.latest["overall_success"] = results["overall"]
+
+    def on_checkpoint(step: int, path: Path) -> None:
+        seed.saved_at = step
+        at_step = [other for other in seeds if other.trained_to == step]
+        if all(other.saved_at == step for other in at_step):
+            tune.report(tune_metrics(step, at_step), checkpoint=tune.Checkpoint.from_directory(str(directory)))
+
+    return Callbacks(on_metrics, on_eval, on_checkpoint)
+
+
+def tune_metrics(step: int, seeds: list[SeedProgress]) -> dict[str, float]:
+    """What Tune's tables show of a trial at `step`: its seeds' mean loss and (once evaluated) success."""
+    metrics = {"step": step}
+    for name in ("total_loss", "overall_success"):
+        values = [seed.latest[name] for seed in seeds if name in seed.latest]
+        if values:
+            metrics[f"mean_{name}"] = sum(values) / len(values)
+    return metrics
 
 
 def run_trial(config: dict, runtime: TrialRuntime) -> None:
-    trial = runtime.trials[config["trial_key"]]
+    group = runtime.groups[config["group_key"]]
     limit_gpu_memory(runtime.gpu_fraction)
-    from ray import tune
+    from hiqc.train import TrainingDiverged, train_seeds
 
-    from hiqc.train import Callbacks, TrainingDiverged, train
-
-    run = TrialRun.attach(client_for(runtime.tracking_uri), runtime.experiment_id, trial, runtime.spec_text, runtime.commit)
-    if run.finished:
-        print(f"trial {trial.run_name} ({trial.key}): its MLflow run {run.run_id} is already FINISHED", flush=True)
+    client = client_for(runtime.tracking_uri)
+    seeds = []
+    for trial in group.trials:
+        run = TrialRun.attach(client, runtime.experiment_id, trial, runtime.spec_text, runtime.commit)
+        if run.finished:
+            print(f"trial {trial.run_name} ({trial.key}): its MLflow run {run.run_id} is already FINISHED", flush=True)
+        else:
+            seeds.append(SeedProgress(trial, run))
+    if not seeds:
         return
-    latest: dict[str, float] = {}
 
-    def on_metrics(step: int, metrics: dict) -> None:
-        run.log_train(step, metrics)
-        latest.update(step=step, total_loss=metrics["train/total_loss"])
-
-    def on_eval(step: int, results: dict) -> None:
-        run.log_eval(step, results)
-        latest["overall_success"] = results["overall"]
-
-    def on_checkpoint(step: int, path: Path) -> None:
-        tune.report(dict(latest), checkpoint=tune.Checkpoint.from_directory(str(path.parent)))
-
-    # The run directory is scratch (Tune keeps the checkpoints, MLflow the metrics). One per trial key:
-    # an attempt killed before it could clean up leaves it to the trial's next attempt to clear.
-    out_dir = Path(tempfile.gettempdir()) / "hiqc-trials" / trial.key
-    shutil.rmtree(out_dir, ignore_errors=True)
+    # The scratch directory (Tune keeps the checkpoints, MLflow the metrics). One per group key: an
+    # attempt killed before it could clean up leaves it to the trial's next attempt to clear.
+    directory = Path(tempfile.gettempdir()) / "hiqc-trials" / group.key
+    shutil.rmtree(directory, ignore_errors=True)
+    diverged: dict[int, TrainingDiverged] = {}
     try:
-        restore_tune_checkpoint(trial, out_dir / "checkpoint")
-        train(trial.config, out_dir, Callbacks(on_metrics, on_eval, on_checkpoint), progress=False)
+        restore_tune_checkpoint(directory, [seed.trial for seed in seeds])
+        # The seeds' configs differ in their seed only, which train_seeds sets for each.
+        train_seeds(seeds[0].trial.config, [seed.trial.seed for seed in seeds],
+                    [directory / seed.trial.key for seed in seeds],
+                    [seed_callbacks(seed, seeds, directory) for seed in seeds], progress=False)
     except TrainingDiverged as err:
-        run.fail(DIVERGED_PREFIX + str(err))
-        print(f"trial {trial.run_name} ({trial.key}) diverged: {err}", flush=True)
-        return
+        diverged = err.by_seed
     except Exception as err:
-        run.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
+        for seed in seeds:
+            seed.run.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
         raise
     finally:
-        shutil.rmtree(out_dir, ignore_errors=True)
-    run.finish()
+        shutil.rmtree(directory, ignore_errors=True)
+    for seed in seeds:
+        if seed.trial.seed in diverged:
+            seed.run.fail(DIVERGED_PREFIX + str(diverged[seed.trial.seed]))
+            print(f"trial {seed.trial.run_name} ({seed.trial.key}) diverged: {diverged[seed.trial.seed]}", flush=True)
+        else:
+            seed.run.finish()

@@ -3,6 +3,7 @@ and the repository's sweeps. Nothing here starts Ray or MLflow."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -146,10 +147,43 @@ def test_validate_prints_the_count_and_a_table_of_trials(tmp_path, capsys):
     path = write_spec(tmp_path, with_fields(grid={"lr": [0.001, 0.0003]}))
     assert main(["sweep", "validate", str(path)]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("sweep spec-test: 8 trials = 2 methods x 1 environment x 2 grid points x 2 seeds\n")
-    for trial in load_spec(path).trials:
-        assert f"{trial.key}  {trial.run_name}" in out
+    assert out.startswith("sweep spec-test: 8 runs = 2 methods x 1 environment x 2 grid points x 2 seeds, "
+                          "in 8 trials of 1 seed\n")
+    for index, trial in enumerate(load_spec(path).trials):
+        assert f"  {index:>5}  {trial.key}  {trial.run_name}" in out
     assert not (tmp_path / "sweeps").exists()
+
+
+@pytest.mark.parametrize("seeds_per_trial,groups",
+                         [(1, [[0], [1], [2]]), (2, [[0, 1], [2]]), (3, [[0, 1, 2]]), (5, [[0, 1, 2]])])
+def test_seeds_per_trial_groups_seeds_and_keeps_every_run(tmp_path, seeds_per_trial, groups):
+    """Each (method, env, grid point)'s seeds in groups of up to seeds_per_trial, in the order listed; the
+    runs (trial keys, names, configs) are the same whatever the grouping."""
+    spec = with_fields(seeds=[0, 1, 2], grid={"lr": [0.001, 0.0003]})
+    ungrouped = load_spec(write_spec(tmp_path, spec))
+    sweep = load_spec(write_spec(tmp_path, {**spec, "seeds_per_trial": seeds_per_trial}))
+    assert sweep.trials == ungrouped.trials
+    assert len(sweep.groups) == 2 * 2 * len(groups)
+    assert [group.seeds for group in sweep.groups[:len(groups)]] == groups
+    for group in sweep.groups:
+        first = group.trials[0]
+        assert {(trial.method, trial.env, json.dumps(trial.overrides)) for trial in group.trials} == {
+            (first.method, first.env, json.dumps(first.overrides))}
+        assert group.key == first.key
+    assert len({group.key for group in sweep.groups}) == len(sweep.groups)
+    assert sweep.groups[0].name == f"gcbc/{POINTMAZE}/s{','.join(map(str, groups[0]))}/lr=0.001"
+
+
+def test_validate_shows_the_runs_of_each_trial(tmp_path, capsys):
+    path = write_spec(tmp_path, with_fields(seeds=[0, 1, 2], seeds_per_trial=2))
+    assert main(["sweep", "validate", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("sweep spec-test: 6 runs = 2 methods x 1 environment x 1 grid point x 3 seeds, "
+                          "in 4 trials of up to 2 seeds\n")
+    sweep = load_spec(path)
+    for index, group in enumerate(sweep.groups):
+        for trial in group.trials:
+            assert f"  {index:>5}  {trial.key}  {trial.run_name}" in out
 
 
 def test_redact_uri_hides_credentials():

@@ -138,8 +138,10 @@ def test_a_diverged_seed_is_named(tmp_path, pointmaze_arrays):
     from hiqc.train import TrainingDiverged
 
     config = run_config(lr=1e30, steps=40, eval_every=40)
-    with pytest.raises(TrainingDiverged, match="seed 0: loss became non-finite"):
+    with pytest.raises(TrainingDiverged, match="seed 0: loss became non-finite") as raised:
         train_seeds(config, [0, 1], [tmp_path / "a", tmp_path / "b"], progress=False, arrays=pointmaze_arrays)
+    assert sorted(raised.value.by_seed) == [0, 1]
+    assert str(raised.value.by_seed[1]).startswith("loss became non-finite")
 
 
 @pytest.mark.parametrize("method", list(METHODS))

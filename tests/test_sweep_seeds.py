@@ -1,0 +1,193 @@
+"""Sweeps with `seeds_per_trial` > 1: a Tune trial trains a group of seeds with `train_seeds`, and every
+seed keeps its own MLflow run, metrics and checkpoint.
+
+The trial's bookkeeping in one process (scripted training standing in for `train_seeds`): a crash and
+its retry from the Tune checkpoint, and a seed that diverges alone. Then a real sweep on a local Ray with
+its embedded MLflow server, its trial worker killed mid-run and retried from both seeds' checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from orchestration.spec import load_spec
+from test_sweep_run import (  # noqa: F401 (dataset_dir is a fixture)
+    BIN, KILLABLE_TRAINING, POINTMAZE, SWEEP_TIMEOUT_S, assert_one_finished_run_per_trial, base_env, dataset_dir,
+    eval_step_reached, hiqc, processes_mentioning, resumed_steps, runs_of, scratch_dir, steps, wait_for, write_spec,
+)
+
+TASKS = ("task1", "task2", "task3", "task4", "task5")
+
+
+class ScriptedTraining:
+    """Stands in for `hiqc.train.train_seeds`, calling back as it does: at each of `steps` past the seeds'
+    checkpoint, the metrics of every seed still training, then each one's evaluation and checkpoint.
+    A seed in `diverges` goes non-finite at that step (no metrics, no checkpoint, trains no further);
+    `crash_after` raises after that step's checkpoints, as a lost worker would end the attempt."""
+
+    def __init__(self, steps: tuple[int, ...], diverges: dict[int, int], crash_after: int | None = None):
+        self.steps = steps
+        self.diverges = diverges
+        self.crash_after = crash_after
+        self.resumed_from: list[int] = []
+
+    def __call__(self, config, seeds, out_dirs, callbacks, progress):
+        from hiqc.train import TrainingDiverged
+
+        metas = [Path(out_dir) / "checkpoint" / "checkpoint.json" for out_dir in out_dirs]
+        self.resumed_from = [json.loads(meta.read_text())["step"] if meta.is_file() else 0 for meta in metas]
+        diverged = {}
+        for step in self.steps:
+            if step <= min(self.resumed_from):
+                continue
+            training = [index for index, seed in enumerate(seeds) if seed not in diverged]
+            for index in training:
+                if self.diverges.get(seeds[index]) == step:
+                    diverged[seeds[index]] = TrainingDiverged(f"loss became non-finite at step {step} (train/total_loss)")
+                else:
+                    callbacks[index].on_metrics(step, {"train/total_loss": 1.0 / step, "perf/steps_per_second": 100.0})
+            for index in (index for index in training if seeds[index] not in diverged):
+                callbacks[index].on_eval(step, {**{task: 0.5 for task in TASKS}, "overall": 0.5})
+                metas[index].parent.mkdir(parents=True, exist_ok=True)
+                metas[index].write_text(json.dumps({"step": step}))
+                callbacks[index].on_checkpoint(step, metas[index].parent / "checkpoint.msgpack")
+            if step == self.crash_after:
+                raise RuntimeError("the worker was lost")
+        if diverged:
+            raise TrainingDiverged("; ".join(f"seed {seed}: {err}" for seed, err in diverged.items()), by_seed=diverged)
+        return [{"overall": 0.5} for _ in seeds]
+
+
+def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tmp_path, monkeypatch, capsys):
+    import ray.tune
+
+    import hiqc.train
+    from orchestration.tracking import client_for, experiment_id_for
+    from orchestration.trainable import TrialRuntime, run_trial
+
+    spec_path = write_spec(tmp_path, "grouped", environments=[POINTMAZE], seeds=[0, 1], seeds_per_trial=2)
+    sweep = load_spec(spec_path)
+    (group,) = sweep.groups
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    runtime = TrialRuntime(groups={group.key: group}, tracking_uri=store,
+                           experiment_id=experiment_id_for(client_for(store), sweep.experiment),
+                           spec_text=sweep.text, commit="test", gpu_fraction=0.0)
+    # Tune's side: every reported checkpoint is kept (a copy, as Tune persists it), the last one restored.
+    reports: list[tuple[dict, Path]] = []
+
+    def report(metrics, checkpoint):
+        kept = tmp_path / "tune" / f"report-{len(reports)}"
+        shutil.copytree(checkpoint.path, kept)
+        reports.append((metrics, kept))
+
+    def last_checkpoint():
+        return ray.tune.Checkpoint.from_directory(str(reports[-1][1])) if reports else None
+
+    monkeypatch.setattr(ray.tune, "report", report)
+    monkeypatch.setattr(ray.tune, "get_checkpoint", last_checkpoint)
+
+    crashing = ScriptedTraining(steps=(500, 1000, 1500), diverges={}, crash_after=1000)
+    monkeypatch.setattr(hiqc.train, "train_seeds", crashing)
+    with pytest.raises(RuntimeError, match="the worker was lost"):
+        run_trial({"group_key": group.key}, runtime)
+    # One Tune checkpoint per checkpoint step, holding both seeds' checkpoints.
+    assert [metrics["step"] for metrics, _ in reports] == [500, 1000]
+    for _, kept in reports:
+        saved = sorted(path.parent.parent.name for path in kept.rglob("checkpoint.json"))
+        assert saved == sorted(trial.key for trial in group.trials)
+    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(store, sweep.experiment)}
+    assert len(runs) == 2 and {run.info.status for run in runs.values()} == {"FAILED"}
+    assert all(run.data.tags["hiqc.failure"] == "errored: RuntimeError: the worker was lost" for run in runs.values())
+
+    # The retry resumes both seeds from the step-1000 checkpoint; seed 1 then diverges alone at 1500.
+    retry = ScriptedTraining(steps=(500, 1000, 1500, 2000), diverges={1: 1500})
+    monkeypatch.setattr(hiqc.train, "train_seeds", retry)
+    run_trial({"group_key": group.key}, runtime)
+    assert retry.resumed_from == [1000, 1000]
+    out = capsys.readouterr().out
+    for trial in group.trials:
+        assert resumed_steps(out, trial.key) == [1000]
+    assert f"trial {group.trials[1].run_name} ({group.trials[1].key}) diverged: loss became non-finite at step 1500" in out
+    # Once seed 1 diverged, each checkpoint step is reported as soon as seed 0 saved its own.
+    assert [metrics["step"] for metrics, _ in reports] == [500, 1000, 1500, 2000]
+    assert reports[-1][0] == {"step": 2000, "mean_total_loss": 1.0 / 2000, "mean_overall_success": 0.5}
+
+    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(store, sweep.experiment)}
+    good, diverged = (runs[trial.key] for trial in group.trials)
+    assert good.info.status == "FINISHED" and "hiqc.failure" not in good.data.tags
+    assert diverged.info.status == "FAILED"
+    assert diverged.data.tags["hiqc.failure"] == "diverged: loss became non-finite at step 1500 (train/total_loss)"
+    assert steps(store, good.info.run_id, "train/total_loss") == [500, 1000, 1500, 2000]
+    assert steps(store, diverged.info.run_id, "train/total_loss") == [500, 1000]
+    assert steps(store, good.info.run_id, "eval/overall_success") == [500, 1000, 1500, 2000]
+    for trial, run in zip(group.trials, (good, diverged)):
+        assert (run.info.run_name, run.data.tags["hiqc.seed"]) == (trial.run_name, str(trial.seed))
+    assert not scratch_dir(group.key).exists()
+
+
+def trial_worker_of(driver_pid: int) -> int | None:
+    """The process of the one live Tune trial of the local Ray that the driver started: looked for among
+    the driver's own descendants only, never another sweep's processes on this machine."""
+    import psutil
+
+    found = []
+    for process in psutil.Process(driver_pid).children(recursive=True):
+        try:
+            if "ImplicitFunc" in " ".join(process.cmdline()):
+                found.append(process.pid)
+        except psutil.Error:  # gone in between
+            continue
+    return found[0] if len(found) == 1 else None
+
+
+@pytest.mark.slow
+def test_a_killed_group_of_seeds_is_retried_from_both_checkpoints_on_local_ray(tmp_path, dataset_dir):
+    """Two seeds in one trial on a local Ray with the embedded MLflow server; the trial's worker is
+    killed after the step-2000 evaluation, and Tune's retry resumes both seeds from their checkpoints.
+    Afterwards: one FINISHED run per seed, with its own tags and every step logged once."""
+    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
+    training = {**KILLABLE_TRAINING, "steps": 4000}
+    spec_path = write_spec(tmp_path, "grouped-seeds", environments=[source], seeds=[0, 1], seeds_per_trial=2,
+                           training=training, max_failures=1)
+    sweep = load_spec(spec_path)
+    (group,) = sweep.groups
+    validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
+    assert "2 runs = 1 method x 1 environment x 1 grid point x 2 seeds, in 1 trial of 2 seeds" in validated.stdout
+
+    store = f"sqlite:///{sweep.directory / 'mlflow' / 'mlflow.db'}"
+    log = tmp_path / "driver.log"
+    with log.open("w") as out:
+        driver = subprocess.Popen([str(BIN / "hiqc"), "sweep", "run", str(spec_path)], env=base_env(),
+                                  stdout=out, stderr=subprocess.STDOUT)
+    try:
+        server = wait_for(lambda: next((line.split()[1] for line in log.read_text().splitlines()
+                                        if line.startswith("MLflow: http://")), None), SWEEP_TIMEOUT_S, "the MLflow server")
+        # By the second evaluation, Tune holds the checkpoint of step 1000 of both seeds.
+        wait_for(lambda: eval_step_reached(server, "grouped-seeds", 2000), SWEEP_TIMEOUT_S, "the evaluation at step 2000")
+        os.kill(wait_for(lambda: trial_worker_of(driver.pid), 60, "the trial's worker"), signal.SIGKILL)
+        assert driver.wait(SWEEP_TIMEOUT_S) == 0, log.read_text()[-6000:]
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+    output = log.read_text()
+    resumed = [resumed_steps(output, trial.key) for trial in group.trials]
+    assert resumed[0] == resumed[1] and len(resumed[0]) == 1 and 1000 <= resumed[0][0] < training["steps"], output[-6000:]
+
+    by_key = assert_one_finished_run_per_trial(store, spec_path)
+    for trial in group.trials:
+        tags = by_key[trial.key].data.tags
+        assert by_key[trial.key].info.run_name == trial.run_name == f"gcbc/{POINTMAZE}/s{trial.seed}"
+        assert (tags["hiqc.seed"], tags["hiqc.trial_key"], tags["hiqc.variant"]) == (str(trial.seed), trial.key, "default")
+        assert "hiqc.failure" not in tags
+    status = hiqc("sweep", "status", "grouped-seeds", "--storage", str(tmp_path / "sweeps"), env=base_env())
+    assert status.returncode == 0 and "sweep grouped-seeds: 2 finished" in status.stdout, status.stdout + status.stderr
+    assert processes_mentioning(str(sweep.directory)) == []
+    assert not scratch_dir(group.key).exists()
