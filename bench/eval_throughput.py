@@ -24,7 +24,7 @@ import numpy as np
 from bench import common
 from hiqc.evaluate import Evaluator, call_rows
 from hiqc.registry import resolve
-from hiqc.train import init_state, make_agent
+from hiqc.train import enable_compilation_cache, init_state, make_agent
 
 TARGET_MAZE_SPEEDUP = 8.0
 
@@ -81,6 +81,7 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=common.csv_list(int), default=None, help="worker process counts (default: powers of 2 up to the cores)")
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/eval_throughput.json)")
     args = parser.parse_args(argv)
+    enable_compilation_cache()  # reruns load compiled executables, as sweep trials do; steady calls are timed
     cores = os.cpu_count() or 1
     workers = args.workers or [w for w in (1, 2, 4, 8, 16, 32) if w <= cores]
 

@@ -17,7 +17,7 @@ import jax
 from bench import common
 from hiqc.data import to_device
 from hiqc.registry import resolve
-from hiqc.train import init_state, init_states, make_agent, make_update
+from hiqc.train import enable_compilation_cache, init_state, init_states, make_agent, make_update
 
 
 def tree_bytes(tree) -> int:
@@ -85,12 +85,14 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    enable_compilation_cache()  # reruns load compiled executables, as sweep trials do; steady calls are timed
 
     dims = common.env_dims(args.env)
     base = {"batch": args.base[0], "width": args.base[1], "rows": args.base[2], "seeds": 1}
     points = []
     for axis, values in (("batch", args.batch), ("width", args.width), ("rows", args.rows), ("seeds", args.seeds)):
-        points += measure_axis(axis, values, base, args, dims)
+        if values:
+            points += measure_axis(axis, values, base, args, dims)
 
     print()
     for point in points:

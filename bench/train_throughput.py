@@ -22,6 +22,8 @@ per-call path.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import os
 import time
 
 import jax
@@ -32,17 +34,15 @@ from bench.host_sampler import host_dataset
 from bench.host_sampler import sample_batch as host_sample_batch
 from hiqc.data import to_device
 from hiqc.registry import METHODS, resolve
-from hiqc.train import gradient_step, init_state, init_states, make_agent, make_update
+from hiqc.train import enable_compilation_cache, gradient_step, init_state, init_states, make_agent, make_update
 
 SIZES = {"paper": (1024, [512, 512, 512]), "small": (256, [256, 256])}
 TARGETS = {"paper_matmul_fraction": 0.85, "paper_speedup": 1.0, "small_speedup": 1.5}
 
 
-def build(method: str, size: str, env: str, arrays: dict, dims: tuple[int, int]):
+def build_agent(method: str, size: str, env: str, dims: tuple[int, int]):
     batch_size, hidden = SIZES[size]
-    config = resolve(method, env, {"batch_size": batch_size, "hidden_dims": hidden})
-    agent = make_agent(config, *dims)
-    return agent, to_device(arrays, agent.start_horizon, agent.narrow_goal_rows)
+    return make_agent(resolve(method, env, {"batch_size": batch_size, "hidden_dims": hidden}), *dims)
 
 
 def per_call_step(agent):
@@ -55,18 +55,32 @@ def per_call_step(agent):
     return jax.jit(step)
 
 
-def measure_paths(method: str, size: str, args, arrays, dims, dot) -> dict:
-    agent, data = build(method, size, args.env, arrays, dims)
-    steps = args.paper_steps if size == "paper" else args.small_steps
-    host_data, sampler, rng = host_dataset(data), agent.sampler_config(), np.random.default_rng(0)
-
+def timed_compile(lowered):
     started = time.perf_counter()
-    fused = make_update(agent, steps).lower(init_state(agent, 0), data).compile()
-    compile_fused = time.perf_counter() - started
-    started = time.perf_counter()
-    single = per_call_step(agent).lower(init_state(agent, 0), host_sample_batch(rng, host_data, sampler)).compile()
-    compile_single = time.perf_counter() - started
+    return lowered.compile(), time.perf_counter() - started
 
+
+def compile_paths(agent, data, steps: int) -> dict:
+    """The fused update and the per-call step of one agent, compiled (run in a compile thread)."""
+    host_data = host_dataset(data)
+    example = host_sample_batch(np.random.default_rng(0), host_data, agent.sampler_config())
+    fused, fused_s = timed_compile(make_update(agent, steps).lower(init_state(agent, 0), data))
+    single, single_s = timed_compile(per_call_step(agent).lower(init_state(agent, 0), example))
+    return {"fused": fused, "single": single, "host_data": host_data, "compile_s": {"fused": fused_s, "per_call": single_s}}
+
+
+def compile_seeds(agent, data, steps: int, counts: list[int]) -> dict:
+    """The update of S vmapped seeds for each S (S = 1: the unvmapped update, as `train_seeds` runs it)."""
+    compiled = {}
+    for count in counts:
+        state = init_states(agent, list(range(count))) if count > 1 else init_state(agent, 0)
+        compiled[count] = make_update(agent, steps, vmap_seeds=count > 1).lower(state, data).compile()
+    return compiled
+
+
+def measure_paths(method: str, size: str, agent, data, compiled: dict, steps: int, rounds: int, dot) -> dict:
+    fused, single, host_data = compiled["fused"], compiled["single"], compiled["host_data"]
+    sampler, rng = agent.sampler_config(), np.random.default_rng(0)
     states = {"fused": init_state(agent, 0), "per_call": init_state(agent, 0)}
 
     def run_fused():
@@ -82,7 +96,7 @@ def measure_paths(method: str, size: str, args, arrays, dims, dot) -> dict:
         return steps
 
     run_fused(), run_per_call()  # warm up: first-call allocations and caches
-    rates = common.interleaved_rates({"fused": run_fused, "per_call": run_per_call, "matmul": dot}, args.rounds)
+    rates = common.interleaved_rates({"fused": run_fused, "per_call": run_per_call, "matmul": dot}, rounds)
     step_flops = common.flops(single)
     memory = common.memory_bytes(fused)
     return {
@@ -100,19 +114,13 @@ def measure_paths(method: str, size: str, args, arrays, dims, dot) -> dict:
         "matmul_fraction": step_flops * rates["fused"] / rates["matmul"],
         "peak_bytes": memory.get("peak"),
         "memory": memory,
-        "compile_s": {"fused": compile_fused, "per_call": compile_single},
+        "compile_s": compiled["compile_s"],
     }
 
 
-def measure_seeds(method: str, size: str, args, arrays, dims) -> list[dict]:
-    agent, data = build(method, size, args.env, arrays, dims)
-    steps = args.small_steps if size == "small" else args.paper_steps
-    compiled, states = {}, {}
-    for count in args.seeds:
-        seeds = list(range(count))
-        state = init_states(agent, seeds) if count > 1 else init_state(agent, 0)
-        compiled[count] = make_update(agent, steps, vmap_seeds=count > 1).lower(state, data).compile()
-        states[count] = state
+def measure_seeds(method: str, size: str, agent, data, compiled: dict, steps: int, rounds: int) -> list[dict]:
+    counts = list(compiled)
+    states = {count: init_states(agent, list(range(count))) if count > 1 else init_state(agent, 0) for count in counts}
 
     def runner(count):
         def run():
@@ -122,10 +130,10 @@ def measure_seeds(method: str, size: str, args, arrays, dims) -> list[dict]:
 
         return run
 
-    paths = {count: runner(count) for count in args.seeds}
+    paths = {count: runner(count) for count in counts}
     for run in paths.values():
         run()
-    rates = common.interleaved_rates(paths, args.rounds)
+    rates = common.interleaved_rates(paths, rounds)
     return [
         {
             "method": method,
@@ -133,10 +141,10 @@ def measure_seeds(method: str, size: str, args, arrays, dims) -> list[dict]:
             "seeds": count,
             "seed_steps_per_s": rates[count],
             "steps_per_s_each": rates[count] / count,
-            "scaling": rates[count] / rates[args.seeds[0]],
+            "scaling": rates[count] / rates[counts[0]],
             "peak_bytes": common.memory_bytes(compiled[count]).get("peak"),
         }
-        for count in args.seeds
+        for count in counts
     ]
 
 
@@ -155,15 +163,18 @@ def main(argv=None) -> None:
     parser.add_argument("--sizes", type=common.csv_list(), default=list(SIZES), help="paper, small")
     parser.add_argument("--paper-steps", type=int, default=2, help="gradient steps per timed call at the paper size")
     parser.add_argument("--small-steps", type=int, default=50, help="gradient steps per timed call at the small size")
-    parser.add_argument("--rounds", type=int, default=3, help="timed rounds per path (median reported)")
+    parser.add_argument("--rounds", type=int, default=4, help="timed rounds per path (median reported)")
     parser.add_argument("--seeds", type=common.csv_list(int), default=[1, 2, 4, 8], help="vmapped seed counts")
     parser.add_argument("--seed-methods", type=common.csv_list(), default=["gcbc", "hiql"], help="methods of the seed sweep ('' for none)")
     parser.add_argument("--seed-size", default="small", choices=list(SIZES))
+    parser.add_argument("--seed-steps", type=int, default=10, help="gradient steps per timed call of the seed sweep")
     parser.add_argument("--env", default="pointmaze-large-navigate-v0", help="dataset id whose shapes and domain defaults are used")
     parser.add_argument("--rows", type=int, default=1_000_000, help="rows of the synthetic dataset")
     parser.add_argument("--matmul-size", type=int, default=None)
+    parser.add_argument("--compile-threads", type=int, default=min(8, os.cpu_count() or 1), help="programs compiled at once")
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/train_throughput.json)")
     args = parser.parse_args(argv)
+    enable_compilation_cache()  # reruns load compiled executables, as sweep trials do; steady calls are timed
     unknown = [m for m in args.methods + args.seed_methods if m not in METHODS]
     bad_sizes = [s for s in args.sizes if s not in SIZES]
     if unknown or bad_sizes:
@@ -178,15 +189,47 @@ def main(argv=None) -> None:
         (a @ a).block_until_ready()
         return 2 * size**3
 
-    rows = []
-    for size_name in args.sizes:
-        for method in args.methods:
-            row = measure_paths(method, size_name, args, arrays, dims, dot)
-            row["targets"] = check_targets(row)
-            rows.append(row)
-            print(f"  {method} {size_name}: fused {row['fused_steps_per_s']:.1f} steps/s, per call "
-                  f"{row['per_call_steps_per_s']:.1f} steps/s, {row['matmul_fraction']:.0%} of matmul", flush=True)
-    seed_rows = [r for method in args.seed_methods for r in measure_seeds(method, args.seed_size, args, arrays, dims)]
+    # One device dataset per start-row rule; every method's programs compile at once in threads (XLA
+    # compiles without the GIL), then the timing runs one path at a time.
+    datasets: dict[tuple, object] = {}
+
+    def dataset_for(agent):
+        key = (agent.start_horizon, agent.narrow_goal_rows)
+        if key not in datasets:
+            datasets[key] = to_device(arrays, *key)
+        return datasets[key]
+
+    steps_of = {"paper": args.paper_steps, "small": args.small_steps}
+    jobs = [("paths", method, size_name) for size_name in args.sizes for method in args.methods]
+    jobs += [("seeds", method, args.seed_size) for method in args.seed_methods if args.seeds]
+    agents = {(method, size_name): build_agent(method, size_name, args.env, dims) for _, method, size_name in jobs}
+    for agent in agents.values():
+        dataset_for(agent)
+
+    def compile_job(job):
+        kind, method, size_name = job
+        agent = agents[method, size_name]
+        if kind == "paths":
+            return compile_paths(agent, dataset_for(agent), steps_of[size_name])
+        return compile_seeds(agent, dataset_for(agent), args.seed_steps, args.seeds)
+
+    started = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(args.compile_threads) as pool:
+        compiled = dict(zip(jobs, pool.map(compile_job, jobs)))
+    print(f"  compiled {len(jobs)} jobs in {time.perf_counter() - started:.0f} s", flush=True)
+
+    rows, seed_rows = [], []
+    for job in jobs:
+        kind, method, size_name = job
+        agent = agents[job[1:]]
+        if kind == "seeds":
+            seed_rows += measure_seeds(method, size_name, agent, dataset_for(agent), compiled[job], args.seed_steps, args.rounds)
+            continue
+        row = measure_paths(method, size_name, agent, dataset_for(agent), compiled[job], steps_of[size_name], args.rounds, dot)
+        row["targets"] = check_targets(row)
+        rows.append(row)
+        print(f"  {method} {size_name}: fused {row['fused_steps_per_s']:.1f} steps/s, per call "
+              f"{row['per_call_steps_per_s']:.1f} steps/s, {row['matmul_fraction']:.0%} of matmul", flush=True)
 
     print()
     for row in rows:
