@@ -2,8 +2,8 @@
 (tests/conftest.py: 100 episodes x 500 steps) with tiny networks, the trained policy beats the
 untrained one (the same run's step-0 evaluation) in the real env by a calibrated margin.
 
-Margins: about half the gains seen while calibrating these exact settings over seeds 0-2; the four
-tests pass in about 90 s here (`pytest tests/test_learning_core.py --durations=5`).
+Margins (0.1-0.15 overall success) demand a clear gain over the same run's step-0 evaluation; the
+four tests pass in about 90 s here (`pytest tests/test_learning_core.py --durations=5`).
 """
 
 import json
