@@ -2,8 +2,33 @@
 (tests/conftest.py: 100 episodes x 500 steps) with tiny networks, the trained policy beats the
 untrained one (the same run's step-0 evaluation) in the real env by a calibrated margin.
 
-Margins (0.1-0.15 overall success) demand a clear gain over the same run's step-0 evaluation; the
-four tests pass in about 90 s here (`pytest tests/test_learning_core.py --durations=5`).
+Calibration: TINY overrides plus each case's, 4 episodes per task, success averaged over the five
+tasks; each seed trained alone with hiqc.train.train exactly as the test does (the helper below with
+{**overrides, "seed": seed}), on an identically generated dataset; CPU, jax 0.10:
+
+    method  steps  overrides                 untrained (seeds 0/1/2)  trained (seeds 0/1/2)  smallest gain  margin
+    gcbc     4000  -                         0.00 / 0.10 / 0.00       0.50 / 0.45 / 0.60     0.35           0.15
+    gciql   10000  -                         0.00 / 0.10 / 0.00       0.25 / 0.20 / 0.20     0.10           0.10
+    crl      4000  latent_dim 64, alpha 0.3  0.00 / 0.10 / 0.00       0.30 / 0.30 / 0.40     0.20           0.10
+    hiql     6000  lr 1e-3                   0.00 / 0.00 / 0.00       0.40 / 0.40 / 0.35     0.35           0.15
+
+The same seeds trained together (hiqc.train.train_seeds; equal up to float rounding, which compounds
+over training) ended at 0.40 / 0.40 / 0.40 (gcbc), 0.35 / 0.25 / 0.20 (gciql), 0.30 / 0.30 / 0.40
+(crl) and 0.40 / 0.60 / 0.40 (hiql). The tests run seed 0 alone. A margin of 0.1 is two episodes
+more than the untrained policy's; gciql's is its smallest gain seen, the others have slack.
+
+What the budget (under a minute per test on 2 CPU cores) allows, and why the overrides (the figures
+below are from seeds 0/1/2 trained together):
+
+- GCIQL at its pointmaze alpha (0.003) is nearly pure Q ascent, so its success measures the critic;
+  the bootstrapped values need ~10^4 steps (0.35 / 0.05 / 0.05 after 8000).
+- CRL at its pointmaze alpha (0.03) does not learn in the budget: 0.00-0.20 up to 10^4 steps and
+  0.00 / 0.25 / 0.50 after 2 x 10^4 (latent 64); its contrastive critic separates future from random
+  goals slowly with tiny networks (categorical accuracy 3.6% over 256 goals after 2 x 10^4 steps).
+  With alpha 0.3 the BC term carries part of the learning, yet the critic still steers: with its
+  labels inverted (a critic that prefers other rows' goals) the same runs end at 0.00 / 0.00 / 0.00.
+  latent_dim 64 instead of 512 keeps the B x B logit matrix cheap.
+- HIQL also learns at the paper's lr 3e-4, more slowly: 0.35 / 0.55 / 0.20 after 10^4 steps.
 """
 
 import json
@@ -19,8 +44,7 @@ CASES = {
     # method: (gradient steps, extra overrides, required gain in overall success over the untrained policy)
     "gcbc": (4000, {}, 0.15),
     "gciql": (10000, {}, 0.1),
-    # At the paper's pointmaze alpha (0.03) CRL's contrastive critic is too weak after a minute's
-    # training to steer the actor; a stronger BC term (antmaze's 0.3) and a 64-d latent learn in time.
+    # At the paper's pointmaze alpha (0.03) CRL does not learn in the budget (see above).
     "crl": (4000, {"latent_dim": 64, "alpha": 0.3}, 0.1),
     "hiql": (6000, {"lr": 1e-3}, 0.15),
 }
