@@ -11,7 +11,9 @@ This module does not import JAX: a worker process only needs numpy and the envir
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import os
 import traceback
 
 import numpy as np
@@ -95,6 +97,27 @@ def serve(connection, dataset_id: str, count: int) -> None:
             connection.send(("error", traceback.format_exc()))
 
 
+# One BLAS thread per worker: OGBench's manipulation envs call numpy's linear algebra at every step, and
+# W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide (on two
+# cores, two workers went from 1.1x to 1.8x the in-process speed with this).
+WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def environment(values: dict[str, str]):
+    """`os.environ` with `values` set (a spawned process copies it at start), restored after."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 class WorkerError(RuntimeError):
     """An environment raised inside a worker process; the message carries the worker's traceback."""
 
@@ -113,7 +136,8 @@ class WorkerEnvs:
         for block in blocks:
             parent, child = context.Pipe()
             process = context.Process(target=serve, args=(child, dataset_id, len(block)), daemon=True)
-            process.start()
+            with environment(WORKER_ENVIRONMENT):
+                process.start()
             self.connections.append(parent)
             self.processes.append(process)
         for connection in self.connections:
