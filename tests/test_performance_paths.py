@@ -23,7 +23,7 @@ from conftest import POINTMAZE, TINY
 
 # bench/ is not an installed package; its baseline sampler is imported from the repository root.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench import host_sampler  # noqa: E402
+from bench import host_sampler, loss_waste  # noqa: E402
 
 
 def tiny_agent(method, **overrides):
@@ -46,6 +46,30 @@ def test_host_sampler_yields_the_device_samplers_batch(method, pointmaze_arrays)
     for key in device:
         assert host[key].shape == device[key].shape, key
         assert host[key].dtype == device[key].dtype, key
+
+
+LOSS_VARIANTS = [(method, {}) for method in METHODS] + [
+    ("hiqc", {"low_value_goals": "subgoal"}),
+    ("hiqc", {"low_critic_goal": "raw"}),
+    ("hiqc", {"low_value_goals": "subgoal", "low_critic_goal": "raw"}),
+]
+
+
+@pytest.mark.parametrize("method, overrides", LOSS_VARIANTS, ids=lambda v: v if isinstance(v, str) else ",".join(v) or "default")
+def test_no_loss_evaluates_a_network_twice_on_the_same_inputs(method, overrides, pointmaze_arrays):
+    agent = tiny_agent(method, **overrides)
+    waste = loss_waste.loss_waste(agent, to_device(pointmaze_arrays[0], agent.start_horizon, agent.narrow_goal_rows))
+    assert waste["loss_forward_matmul_flops"] > 0
+    assert waste["duplicated_flops"] == 0
+
+
+def test_the_duplicate_finder_counts_a_product_repeated_under_stop_gradient():
+    x, w = jnp.ones((8, 4)), jnp.ones((4, 3))
+    twice = jax.make_jaxpr(lambda w, x: (x @ w).sum() + (x @ jax.lax.stop_gradient(w)).sum())(w, x).jaxpr
+    distinct = jax.make_jaxpr(lambda w, x: (x @ w).sum() + ((2 * x) @ w).sum())(w, x).jaxpr
+    assert loss_waste.duplicated_flops(twice) == 2 * 8 * 4 * 3
+    assert loss_waste.duplicated_flops(distinct) == 0
+    assert loss_waste.matmul_flops(distinct) == 2 * 2 * 8 * 4 * 3
 
 
 @pytest.mark.parametrize("method", ["gcbc", "hiql"])

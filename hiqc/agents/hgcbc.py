@@ -57,7 +57,7 @@ class HGCBC(Hierarchical):
             metrics = {"high_actor_loss": high_loss}
             low_goals = s_w
         else:
-            value_loss, value_metrics = self.high_value_loss(params, target_params, batch)
+            value_loss, value_metrics = self.high_value_loss(params, target_params, batch, self.encode(params, s, batch["value_goals"]))
             actor_loss, actor_metrics = self.high_actor_loss(params, batch)
             high_loss, metrics = value_loss + actor_loss, {**value_metrics, **actor_metrics}
             low_goals = self.encode(jax.lax.stop_gradient(params), s, s_w)

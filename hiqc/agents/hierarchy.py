@@ -99,13 +99,16 @@ class Hierarchical(Agent):
         """The latent the low level acts toward: π_H's mean, length-normalized to √rep_dim (OPEN-10)."""
         return length_normalize(self.apply(params, "high_actor", observations, goals))
 
-    def high_value_loss(self, params, target_params, batch):
+    def high_value_loss(self, params, target_params, batch, z):
         """L1: c-step IVL. Each member regresses on its own target head at s_{i+n}; the expectile weight's
-        sign is the target heads' min at s_{i+n} minus their mean at s_i."""
+        sign is the target heads' min at s_{i+n} minus their mean at s_i.
+
+        `z` is φ([s; g]) of the value goals with online parameters (L1 is what trains φ); the caller
+        computes it so that a low level reading sg(z) does not evaluate φ a second time.
+        """
         c = self.config
         s, g = batch["observations"], batch["value_goals"]
         returns, bootstrap = window_returns(batch["window_steps"], batch["window_successes"], batch["rewards"], c["discount"], c["window_reward"])
-        z = self.encode(params, s, g)
         target_next = self.high_values(jax.lax.stop_gradient(params), batch["window_observations"], g, target_params["high_value"])
         target_cur = self.nets["high_value"].apply(target_params["high_value"], s, jax.lax.stop_gradient(z))
         advantage = returns + bootstrap * target_next.min(0) - target_cur.mean(0)

@@ -88,13 +88,21 @@ class HiQC(Hierarchical):
 
     def loss(self, params, target_params, batch, key):
         c = self.config
-        high_value_loss, high_value_metrics = self.high_value_loss(params, target_params, batch)
+        s, s_k, chunks, s_w = batch["observations"], batch["chunk_observations"], batch["action_chunks"], batch["low_actor_goals"]
+        frozen = jax.lax.stop_gradient(params)
+        z_value = self.encode(params, s, batch["value_goals"])
+        high_value_loss, high_value_metrics = self.high_value_loss(params, target_params, batch, z_value)
         high_actor_loss, high_actor_metrics = self.high_actor_loss(params, batch)
 
-        s, s_k, chunks = batch["observations"], batch["chunk_observations"], batch["action_chunks"]
-        frozen = jax.lax.stop_gradient(params)
+        # Each network runs once per distinct input: the critics' goal latent at s is L1's φ (value goals)
+        # or L5's (subgoals) under stop-gradient, and with subgoal critic goals L5 reads L3/L4's outputs.
         goals, steps, successes, rewards = self.low_window(batch)
-        z_v = self.critic_goals(frozen, s, goals)
+        critic_goal_is_subgoal = c["low_value_goals"] == "subgoal"
+        z_w = self.encode(frozen, s, s_w)
+        if self.raw_critic_goals:
+            z_v = goals
+        else:
+            z_v = z_w if critic_goal_is_subgoal else jax.lax.stop_gradient(z_value)
         z_v_next = self.critic_goals(frozen, s_k, goals)
 
         # L3: V_L toward the target critics' min (GCIQL pattern).
@@ -109,10 +117,11 @@ class HiQC(Hierarchical):
         low_critic_loss = jnp.square(q_targets - q).mean(1).sum()
 
         # L5: advantage-weighted chunk policy toward the c-step subgoal.
-        s_w = batch["low_actor_goals"]
-        z_w = self.encode(frozen, s, s_w)
-        z_w_critic = s_w if self.raw_critic_goals else z_w
-        low_advantage = self.apply(frozen, "low_critic", s, z_w_critic, chunks).min(0) - self.apply(frozen, "low_value", s, z_w_critic)
+        if critic_goal_is_subgoal:
+            low_advantage = jax.lax.stop_gradient(q.min(0) - v)
+        else:
+            z_w_critic = s_w if self.raw_critic_goals else z_w
+            low_advantage = self.apply(frozen, "low_critic", s, z_w_critic, chunks).min(0) - self.apply(frozen, "low_value", s, z_w_critic)
         errors = self.policy.errors(self.nets["low_actor"], params["low_actor"], key, s, z_w, chunks)
         low_actor_loss = (self.awr(low_advantage, c["low_alpha"]) * errors).mean()
 
