@@ -227,9 +227,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None
         print(f"MLflow: {redact_uri(trial_uri)} (experiment {sweep.experiment!r})", flush=True)
         client = client_for(trial_uri)
         experiment_id = experiment_id_for(client, sweep.experiment)
+        eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(
             groups={group.key: group for group in sweep.groups}, tracking_uri=trial_uri, experiment_id=experiment_id,
             spec_text=sweep.text, commit=commit, gpu_fraction=sweep.spec.resources.gpu,
+            eval_workers=eval_workers, eval_in_background=eval_in_background,
         )
         errors: dict[str, str] = {}
         try:
@@ -304,8 +306,10 @@ def print_trial_table(sweep: Sweep) -> None:
     tracking = redact_uri(spec.mlflow.tracking_uri) if spec.mlflow.tracking_uri else (
         f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
     print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
-    print(f"each trial (its seeds in one process): {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU; "
-          f"at most {spec.max_concurrent_trials or 'as many as fit'} at once; retried up to {spec.max_failures} times")
+    eval_workers, eval_in_background = spec.resources.evaluation()
+    print(f"each trial (its seeds in one process): {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU, evaluated "
+          f"{'in the background' if eval_in_background else 'between updates'} with "
+          f"{counted(eval_workers, 'env worker') if eval_workers else 'its envs in-process'}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; retried up to {spec.max_failures} times")
     width = max(len(trial.run_name) for trial in sweep.trials)
     print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
     for index, group in enumerate(sweep.groups):

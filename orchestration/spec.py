@@ -86,10 +86,37 @@ class Training(StrictModel):
 
 
 class Resources(StrictModel):
-    """What one trial holds: CPUs and a fraction of one GPU (fractions pack trials onto a GPU)."""
+    """What one trial holds: CPUs and a fraction of one GPU (fractions pack trials onto a GPU), and how
+    its evaluation uses them (the results are the same either way: evaluation is seeded)."""
 
     cpu: float = Field(1.0, gt=0)
     gpu: float = Field(0.0, ge=0, le=1)
+    # Env worker processes stepping the evaluation's physics, and whether it runs in a thread beside
+    # training. "auto": a trial that trains on a GPU leaves its CPUs to the envs (one per CPU but the
+    # trainer's, in the background); a CPU-only trial needs its cores for training (in-process, in turn).
+    eval_workers: NonNegativeInt | Literal["auto"] = "auto"
+    eval_in_background: bool | Literal["auto"] = "auto"
+
+    @field_validator("eval_workers", mode="before")
+    @classmethod
+    def check_eval_workers(cls, value: Any) -> Any:
+        if value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise ValueError(f"expected a number of env worker processes (0 or more) or 'auto', got {value!r}")
+        return value
+
+    @field_validator("eval_in_background", mode="before")
+    @classmethod
+    def check_eval_in_background(cls, value: Any) -> Any:
+        if value != "auto" and not isinstance(value, bool):
+            raise ValueError(f"expected true, false or 'auto', got {value!r}")
+        return value
+
+    def evaluation(self) -> tuple[int, bool]:
+        """(env worker processes, background) with "auto" resolved."""
+        on_gpu = self.gpu > 0
+        workers = max(0, int(self.cpu) - 1) if on_gpu else 0
+        return (workers if self.eval_workers == "auto" else self.eval_workers,
+                on_gpu if self.eval_in_background == "auto" else self.eval_in_background)
 
 
 class Tracking(StrictModel):

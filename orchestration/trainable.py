@@ -38,6 +38,8 @@ class TrialRuntime:
     spec_text: str
     commit: str
     gpu_fraction: float
+    eval_workers: int
+    eval_in_background: bool
 
 
 class TrialNames:
@@ -153,7 +155,8 @@ def run_trial(config: dict, runtime: TrialRuntime) -> None:
         # The seeds' configs differ in their seed only, which train_seeds sets for each.
         train_seeds(seeds[0].trial.config, [seed.trial.seed for seed in seeds],
                     [directory / seed.trial.key for seed in seeds],
-                    [seed_callbacks(seed, seeds, directory) for seed in seeds], progress=False)
+                    [seed_callbacks(seed, seeds, directory) for seed in seeds], progress=False,
+                    eval_workers=runtime.eval_workers, eval_in_background=runtime.eval_in_background)
     except TrainingDiverged as err:
         diverged = err.by_seed
     except Exception as err:

@@ -50,6 +50,8 @@ MALFORMED = [
     ("empty-seeds", with_fields(seeds=[]), "seeds: List should have at least 1 item"),
     ("negative-steps", with_fields(training={"steps": -5}), "training.steps: Input should be greater than 0"),
     ("gpu-over-one", with_fields(resources={"gpu": 1.5}), "resources.gpu: Input should be less than or equal to 1"),
+    ("eval-workers-negative", with_fields(resources={"eval_workers": -1}), "resources.eval_workers: expected a number of env worker processes (0 or more) or 'auto', got -1"),
+    ("eval-background-word", with_fields(resources={"eval_in_background": "sometimes"}), "resources.eval_in_background: expected true, false or 'auto', got 'sometimes'"),
     ("duplicate-method", with_fields(methods=["gcbc", "gcbc"]), "methods: 'gcbc' is listed twice"),
     ("duplicate-seed", with_fields(seeds=[3, 3]), "seeds: 3 is listed twice"),
     ("unknown-override", with_fields(overrides={"hidden_dim": [64]}), "overrides.hidden_dim: unknown config key"),
@@ -223,3 +225,19 @@ def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
     text = yaml.safe_dump({"storage": str(tmp_path / "sweeps"), **VALID}) + "overrides:\n  lr: 3e-4\n"
     sweep = load_spec(write_spec(tmp_path, text))
     assert {trial.config["lr"] for trial in sweep.trials} == {3e-4}
+
+
+@pytest.mark.parametrize("resources, expected", [
+    ({}, (0, False)),  # a CPU-only trial trains on its cores: in-process evaluation, between updates
+    ({"cpu": 4}, (0, False)),
+    ({"cpu": 4, "gpu": 0.25}, (3, True)),  # on a GPU: the trial's CPUs but the trainer's step the envs
+    ({"cpu": 1, "gpu": 1}, (0, True)),
+    ({"cpu": 2.5, "gpu": 0.5, "eval_workers": 0}, (0, True)),
+    ({"cpu": 8, "eval_workers": 2, "eval_in_background": True}, (2, True)),
+    ({"cpu": 8, "gpu": 1, "eval_in_background": False}, (7, False)),
+])
+def test_evaluation_settings_resolve_auto_from_the_resources(resources, expected):
+    from orchestration.spec import Resources
+
+    assert Resources(**resources).evaluation() == expected
+

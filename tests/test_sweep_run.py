@@ -239,7 +239,9 @@ def test_smoke_sweep_end_to_end_on_local_ray(tmp_path):
 def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(tmp_path, dataset_dir, cluster, mlflow_server):
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
     # lr 1e30 makes the loss non-finite within the first log interval.
-    spec_path = write_spec(tmp_path, "two-node", environments=[source], grid={"lr": [0.0003, 1.0e30]}, max_failures=2)
+    # Evaluation as a GPU trial's "auto" runs it: env worker processes, in a thread beside training.
+    spec_path = write_spec(tmp_path, "two-node", environments=[source], grid={"lr": [0.0003, 1.0e30]}, max_failures=2,
+                           resources={"cpu": 1, "eval_workers": 1, "eval_in_background": True})
     sweep = load_spec(spec_path)
     # Credentials in the tracking URI (this server ignores them) must never be printed, logged or stored.
     password = secrets.token_hex(8)
@@ -260,6 +262,7 @@ def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(tmp_p
         assert not any(password in value for value in [*run.data.params.values(), *run.data.tags.values()])
     good, diverged = sorted(sweep.trials, key=lambda trial: trial.config["lr"])
     assert runs[good.key].info.status == "FINISHED"
+    assert steps(mlflow_server, runs[good.key].info.run_id, "eval/overall_success") == [1000]
     assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags["hiqc.variant"] == "lr=1e+30"
     assert runs[diverged.key].data.tags["hiqc.axis.lr"] == "1e+30"
     assert runs[diverged.key].data.tags["hiqc.failure"].startswith("diverged: loss became non-finite at step 250")

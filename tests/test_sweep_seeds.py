@@ -37,10 +37,12 @@ class ScriptedTraining:
         self.diverges = diverges
         self.crash_after = crash_after
         self.resumed_from: list[int] = []
+        self.evaluation: tuple[int, bool] | None = None
 
-    def __call__(self, config, seeds, out_dirs, callbacks, progress):
+    def __call__(self, config, seeds, out_dirs, callbacks, progress, *, eval_workers, eval_in_background):
         from hiqc.train import TrainingDiverged
 
+        self.evaluation = (eval_workers, eval_in_background)
         metas = [Path(out_dir) / "checkpoint" / "checkpoint.json" for out_dir in out_dirs]
         self.resumed_from = [json.loads(meta.read_text())["step"] if meta.is_file() else 0 for meta in metas]
         diverged = {}
@@ -78,7 +80,8 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     runtime = TrialRuntime(groups={group.key: group}, tracking_uri=store,
                            experiment_id=experiment_id_for(client_for(store), sweep.experiment),
-                           spec_text=sweep.text, commit="test", gpu_fraction=0.0)
+                           spec_text=sweep.text, commit="test", gpu_fraction=0.0,
+                           eval_workers=3, eval_in_background=True)
     # Tune's side: every reported checkpoint is kept (a copy, as Tune persists it), the last one restored.
     reports: list[tuple[dict, Path]] = []
 
@@ -111,6 +114,7 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     monkeypatch.setattr(hiqc.train, "train_seeds", retry)
     run_trial({"group_key": group.key}, runtime)
     assert retry.resumed_from == [1000, 1000]
+    assert crashing.evaluation == retry.evaluation == (3, True)  # the runtime's evaluation settings reach train_seeds
     out = capsys.readouterr().out
     for trial in group.trials:
         assert resumed_steps(out, trial.key) == [1000]
