@@ -1,7 +1,8 @@
 """Evaluation throughput: the batched evaluator (a pool of envs, one jitted policy call per step for the
 live episodes) against one episode at a time (the public reference's sequential loop: one env, a
 batch-of-one policy call per step), in the same run, on a maze and on a manipulation env, with the envs
-stepped in this process and in persistent worker processes. Reports seconds per env step, the speedup, and how
+stepped in this process and in persistent worker processes (one lane, or two stepped in turn so that
+the policy of one overlaps the physics of the other). Reports seconds per env step, the speedup, and how
 the time splits between the policy and the physics.
 
     python -m bench.eval_throughput                                   # CPU-sized defaults
@@ -42,8 +43,8 @@ def warm_up(evaluator: Evaluator, params) -> float:
     return time.perf_counter() - started
 
 
-def measure(label: str, agent, params, dataset_id: str, episodes_per_task: int, tasks, envs=None, workers=0) -> dict:
-    with Evaluator(agent, dataset_id, episodes_per_task, seed=0, tasks=tasks, envs=envs, workers=workers) as evaluator:
+def measure(label: str, agent, params, dataset_id: str, episodes_per_task: int, tasks, envs=None, workers=0, lanes=1) -> dict:
+    with Evaluator(agent, dataset_id, episodes_per_task, seed=0, tasks=tasks, envs=envs, workers=workers, lanes=lanes) as evaluator:
         setup = warm_up(evaluator, params)
         started = time.perf_counter()
         evaluator.evaluate(params)
@@ -55,6 +56,7 @@ def measure(label: str, agent, params, dataset_id: str, episodes_per_task: int, 
             "episodes": len(evaluator.episode_tasks()),
             "envs": evaluator.env_count,
             "workers": workers,
+            "lanes": lanes,
             "env_steps": steps,
             "seconds": seconds,
             "us_per_env_step": 1e6 * seconds / steps,
@@ -97,8 +99,10 @@ def main(argv=None) -> None:
         # One env per episode, so that worker processes split the episodes evenly.
         envs = episodes * len(tasks)
         runs = [measure("batched", agent, params, dataset_id, episodes, tasks, envs=envs)]
-        runs += [measure(f"batched, {w} workers", agent, params, dataset_id, episodes, tasks, envs=envs, workers=w)
-                 for w in workers]
+        # Two lanes: the workers step one half of the envs while this process acts for the other half.
+        runs += [measure(f"batched, {w} workers, {lanes} lane{'s' if lanes > 1 else ''}", agent, params, dataset_id,
+                         episodes, tasks, envs=envs, workers=w, lanes=lanes)
+                 for w in workers for lanes in (1, 2)]
         for row in [sequential] + runs:
             row["speedup"] = sequential["us_per_env_step"] / row["us_per_env_step"]
         rows += [sequential] + runs
@@ -110,7 +114,7 @@ def main(argv=None) -> None:
         row["policy_pct"], row["physics_pct"] = 100 * row["policy_share"], 100 * row["physics_share"]
     common.print_table(rows, [
         ("env", "env", ""), ("mode", "mode", ""), ("episodes", "episodes", ""), ("envs", "envs", ""),
-        ("env_steps", "env steps", ""), ("us_per_env_step", "us/env step", ".0f"), ("speedup", "speedup", ".1f"),
+        ("lanes", "lanes", ""), ("env_steps", "env steps", ""), ("us_per_env_step", "us/env step", ".0f"), ("speedup", "speedup", ".1f"),
         ("policy_pct", "policy %", ".0f"), ("physics_pct", "physics %", ".0f"), ("setup_s", "setup s", ".1f"),
     ])
     print(f"\nmaze: best batched speedup {maze_batched['speedup']:.1f}x ({maze_batched['mode']}; target >= {TARGET_MAZE_SPEEDUP:.0f}x): "

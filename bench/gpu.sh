@@ -26,7 +26,7 @@ else
   "$PYTHON" -c "import jax, sys; sys.exit(jax.devices()[0].platform != 'gpu')" \
     || { echo "bench/gpu.sh needs a CUDA device visible to JAX (pip install -e . \"jax[cuda12]\")" >&2; exit 2; }
   train_args=(--paper-steps 200 --small-steps 1000 --rounds 3 --seeds 1,2,4,8 --seed-methods hiql,hiqc --seed-size paper --seed-steps 100)
-  eval_args=(--maze-episodes 50 --manip-episodes 2 --manip-tasks 1,2,3,4,5 --workers 4,16)
+  eval_args=(--maze-episodes 20 --manip-episodes 2 --manip-tasks 1,2,3,4,5 --workers 4,16)
   compile_args=(--methods hiql,hiqc --size paper)
   scaling_args=(--method hiqc --base 1024,512,1000000 --depth 3 --batch 256,1024,4096 --width 256,512,1024 --rows 1000000,10000000 --seeds "" --steps 100)
   waste_args=()

@@ -6,12 +6,19 @@ A pool holds a fixed number of OGBench environments (slots). `reset` starts epis
 worker that owns a slot of the call before any reply is read, so the workers' physics runs in parallel.
 Both pools run the same `LocalEnvs` code, so their results are identical.
 
+Calls can also be split into `submit` and `collect`: a worker pool returns from `submit` at once, so
+the caller can compute while the workers step (the evaluator computes one group of episodes' actions
+while the other group's envs step); a local pool does the work in `submit`.
+
 This module does not import JAX: a worker process only needs numpy and the environments.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import dataclasses
+import itertools
 import multiprocessing
 import os
 import traceback
@@ -72,6 +79,12 @@ class LocalEnvs:
             observations.append(ob)
         return np.asarray(observations, np.float32), successes, done, steps
 
+    def submit(self, method: str, *args):
+        return getattr(self, method)(*args)
+
+    def collect(self, submitted):
+        return submitted
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -122,9 +135,21 @@ class WorkerError(RuntimeError):
     """An environment raised inside a worker process; the message carries the worker's traceback."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Submitted:
+    """A call sent to the workers: its ticket, and which rows of the call each worker has."""
+
+    ticket: int
+    shares: list[tuple[int, np.ndarray]]
+    rows: int
+
+
 class WorkerEnvs:
     """`count` environments split over `workers` persistent processes (spawned, so no JAX state is
-    forked). Call `close` when done; the processes are daemons, so they also end with this process."""
+    forked). Call `close` when done; the processes are daemons, so they also end with this process.
+
+    Several calls may be outstanding: each worker answers its commands in the order they were sent, and
+    a reply read while waiting for a later call's is kept until that call is collected."""
 
     def __init__(self, dataset_id: str, count: int, workers: int):
         context = multiprocessing.get_context("spawn")
@@ -141,44 +166,57 @@ class WorkerEnvs:
             self.connections.append(parent)
             self.processes.append(process)
         for connection in self.connections:
-            self.receive(connection)
+            self.receive(connection.recv())
+        self.tickets = itertools.count()
+        self.sent = [collections.deque() for _ in self.connections]  # per worker: tickets awaiting a reply
+        self.replies = [{} for _ in self.connections]  # per worker: replies read ahead of their collect
 
     def __len__(self) -> int:
         return self.count
 
     @staticmethod
-    def receive(connection):
-        status, value = connection.recv()
+    def receive(reply):
+        status, value = reply
         if status == "error":
             raise WorkerError(f"an evaluation environment failed in a worker process:\n{value}")
         return value
 
-    def call(self, method: str, slots: np.ndarray, *per_slot: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Run `method` on each worker's share of `slots` in parallel; outputs in the order of `slots`."""
+    def submit(self, method: str, slots: np.ndarray, *per_slot: np.ndarray) -> Submitted:
+        """Send `method` to the workers owning `slots` (each its share) and return without waiting."""
         owners = self.owner[slots]
         shares = [(w, np.nonzero(owners == w)[0]) for w in range(len(self.connections))]
         shares = [(w, rows) for w, rows in shares if len(rows)]
+        ticket = next(self.tickets)
         for w, rows in shares:
             self.connections[w].send((method, (self.local[slots[rows]], *(x[rows] for x in per_slot))))
+            self.sent[w].append(ticket)
+        return Submitted(ticket, shares, len(slots))
+
+    def collect(self, submitted: Submitted) -> tuple[np.ndarray, ...]:
+        """The outputs of a submitted call, in the order of its `slots`."""
         outputs = None
-        for w, rows in shares:
-            part = self.receive(self.connections[w])
+        for w, rows in submitted.shares:
+            while submitted.ticket not in self.replies[w]:
+                self.replies[w][self.sent[w].popleft()] = self.connections[w].recv()
+            part = self.receive(self.replies[w].pop(submitted.ticket))
             if outputs is None:
-                outputs = [np.empty((len(slots),) + p.shape[1:], p.dtype) for p in part]
+                outputs = [np.empty((submitted.rows,) + p.shape[1:], p.dtype) for p in part]
             for out, p in zip(outputs, part):
                 out[rows] = p
         return tuple(outputs)
 
     def reset(self, slots, seeds, tasks):
-        return self.call("reset", slots, seeds, tasks)
+        return self.collect(self.submit("reset", slots, seeds, tasks))
 
     def step(self, slots, actions):
-        return self.call("step", slots, actions)
+        return self.collect(self.submit("step", slots, actions))
 
     def close(self) -> None:
-        for connection, process in zip(self.connections, self.processes):
+        for w, (connection, process) in enumerate(zip(self.connections, self.processes)):
             if process.is_alive():
+                for _ in self.sent[w]:  # replies to calls never collected
+                    connection.recv()
                 connection.send(("close", ()))
-                self.receive(connection)
+                self.receive(connection.recv())
             process.join()
         self.connections, self.processes = [], []

@@ -15,7 +15,9 @@ evaluation) gives the same scores as the batched pool.
 
 from __future__ import annotations
 
+import collections
 import functools
+import os
 import time
 import weakref
 
@@ -70,12 +72,16 @@ class Evaluator:
 
     envs: how many environments step together (default: every episode for the mazes, 8 per process
     for the manipulation envs). workers: 0 steps them in this process; W > 0 in W persistent worker
-    processes, each owning a block of the envs, for envs whose physics dominates. Call `close` (or use
-    the evaluator as a context manager) to end the workers.
+    processes, each owning a block of the envs, for envs whose physics dominates. lanes: the envs are
+    split into this many groups stepped in turn, so that the workers step one group while this process
+    computes the next group's actions; that needs a core for this process beside the workers' (on two
+    cores, 1 worker: 1.2x from two lanes; 2 workers: 0.8x), so the default is 2 when there are workers
+    and fewer of them than the machine's cores, else 1. Call `close` (or use the evaluator as a context
+    manager) to end the workers.
     """
 
     def __init__(self, agent: Agent, dataset_id: str, episodes_per_task: int, seed: int = 0, tasks=TASK_IDS,
-                 envs: int | None = None, workers: int = 0):
+                 envs: int | None = None, workers: int = 0, lanes: int | None = None):
         self.agent = agent
         self.dataset_id = dataset_id
         self.env_name = env_name_of(dataset_id)
@@ -85,6 +91,7 @@ class Evaluator:
         self.workers = workers
         self.env_count = min(envs or default_env_count(dataset_id, len(self.episode_tasks()), workers), len(self.episode_tasks()))
         self.pool: LocalEnvs | WorkerEnvs | None = None
+        self.lanes = lanes or (2 if 0 < workers < (os.cpu_count() or 1) else 1)
         self.policy = jax.jit(functools.partial(per_episode, agent.act))
         self.hold_goals = jax.jit(functools.partial(per_episode, agent.hold_goals))
         self.keys = jax.jit(episode_keys)
@@ -170,9 +177,9 @@ class Evaluator:
         held = None  # per env: what `act` receives in place of the goal, for agents that hold a plan
         hold_key = jax.random.split(base_key)[1]  # a key stream of its own, apart from act's
 
-        start(np.arange(len(pool)))
-        while (running >= 0).any():
-            envs = np.nonzero(running >= 0)[0]
+        def act(envs):
+            """Actions for the live episodes in `envs` (one policy call, plus one for due held goals)."""
+            nonlocal held
             episodes = running[envs]
             call_goals = goals[envs]
             if hold_calls is not None:
@@ -184,12 +191,33 @@ class Evaluator:
                 call_goals = held[envs]
             actions = self.act(params, base_key, episodes, calls[episodes], observations[envs], call_goals)
             calls[episodes] += 1
+            return actions
+
+        # The envs form `lanes` groups stepped in turn: while one group's envs step in the worker
+        # processes, this process computes the next group's actions. (In-process envs: one group.)
+        lanes = [np.arange(lane, len(pool), self.lanes) for lane in range(min(self.lanes, len(pool)))]
+        start(np.arange(len(pool)))
+        stepping = collections.deque()
+
+        def step(lane):
+            envs = lane[running[lane] >= 0]
+            if len(envs):
+                actions = act(envs)
+                started = time.perf_counter()
+                stepping.append((lane, envs, pool.submit("step", envs, actions)))
+                self.seconds["physics"] += time.perf_counter() - started
+
+        for lane in lanes:
+            step(lane)
+        while stepping:
+            lane, envs, submitted = stepping.popleft()
             started = time.perf_counter()
-            observations[envs], success[episodes], done, steps = pool.step(envs, actions)
+            observations[envs], success[running[envs]], done, steps = pool.collect(submitted)
             self.seconds["physics"] += time.perf_counter() - started
-            lengths[episodes] += steps
+            lengths[running[envs]] += steps
             running[envs[done]] = -1
             start(envs[done])
+            step(lane)
         self.env_steps += int(lengths.sum())
         self.episode_lengths, self.episode_successes = lengths, success
         results = {f"task{task}": float(success[tasks == task].mean()) for task in self.tasks}

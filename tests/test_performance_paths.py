@@ -199,11 +199,14 @@ def test_batched_and_worker_evaluation_equal_one_episode_at_a_time():
     params = init_state(tiny_agent("gcbc"), 0).params
     batched, batched_lengths, batched_calls = evaluation(params)
     sequential, sequential_lengths, sequential_calls = evaluation(params, envs=1)
-    workers, workers_lengths, _ = evaluation(params, envs=4, workers=2)
+    workers, workers_lengths, _ = evaluation(params, envs=4, workers=2, lanes=1)
+    # Two lanes: a worker holds outstanding steps of both, and resets queue behind the other lane's step.
+    lanes, lanes_lengths, _ = evaluation(params, envs=5, workers=2, lanes=2)
     assert 0.0 < batched["overall"] < 1.0  # some episodes end early, so the pool is refilled and reordered
-    assert batched == sequential == workers
+    assert batched == sequential == workers == lanes
     np.testing.assert_array_equal(batched_lengths, sequential_lengths)
     np.testing.assert_array_equal(batched_lengths, workers_lengths)
+    np.testing.assert_array_equal(batched_lengths, lanes_lengths)
     assert batched_calls == batched_lengths.max() and sequential_calls == batched_lengths.sum()
 
 
