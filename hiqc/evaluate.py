@@ -96,7 +96,8 @@ class Evaluator:
         self.hold_goals = jax.jit(functools.partial(per_episode, agent.hold_goals))
         self.keys = jax.jit(episode_keys)
         self.policy_calls = 0
-        # Over all evaluations: env steps, and wall-clock seconds in policy calls and in env resets and steps.
+        # Over all evaluations: env steps, and wall-clock seconds in policy calls and in env resets and
+        # steps (with workers: sending to them and waiting for them, the part of their physics not overlapped).
         self.env_steps = 0
         self.seconds = {"policy": 0.0, "physics": 0.0}
         # Of the last evaluation, per episode (tasks in order): env steps taken and final success flag.
@@ -194,7 +195,7 @@ class Evaluator:
             return actions
 
         # The envs form `lanes` groups stepped in turn: while one group's envs step in the worker
-        # processes, this process computes the next group's actions. (In-process envs: one group.)
+        # processes, this process computes the next group's actions.
         lanes = [np.arange(lane, len(pool), self.lanes) for lane in range(min(self.lanes, len(pool)))]
         start(np.arange(len(pool)))
         stepping = collections.deque()

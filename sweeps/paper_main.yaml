@@ -28,6 +28,8 @@ training:
   steps: 1000000
   eval_every: 100000
   eval_episodes: 50
+# Four trials share a GPU. Evaluation is "auto": each trial's second CPU runs an env worker process
+# and the evaluation runs beside the training (resources.eval_workers / eval_in_background override it).
 resources:
   cpu: 2
   gpu: 0.25
