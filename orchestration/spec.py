@@ -92,8 +92,9 @@ class Resources(StrictModel):
     cpu: float = Field(1.0, gt=0)
     gpu: float = Field(0.0, ge=0, le=1)
     # Env worker processes stepping the evaluation's physics, and whether it runs in a thread beside
-    # training. "auto": a trial that trains on a GPU leaves its CPUs to the envs (one per CPU but the
-    # trainer's, in the background); a CPU-only trial needs its cores for training (in-process, in turn).
+    # training. "auto": one worker per CPU of the trial but the trainer's (so a 1-CPU trial steps its
+    # envs in-process); in the background when the trial trains on a GPU, whose CPUs are then free for
+    # the envs, and between updates on a CPU-only trial, whose cores are the ones training.
     eval_workers: NonNegativeInt | Literal["auto"] = "auto"
     eval_in_background: bool | Literal["auto"] = "auto"
 
@@ -113,10 +114,8 @@ class Resources(StrictModel):
 
     def evaluation(self) -> tuple[int, bool]:
         """(env worker processes, background) with "auto" resolved."""
-        on_gpu = self.gpu > 0
-        workers = max(0, int(self.cpu) - 1) if on_gpu else 0
-        return (workers if self.eval_workers == "auto" else self.eval_workers,
-                on_gpu if self.eval_in_background == "auto" else self.eval_in_background)
+        return (max(0, int(self.cpu) - 1) if self.eval_workers == "auto" else self.eval_workers,
+                self.gpu > 0 if self.eval_in_background == "auto" else self.eval_in_background)
 
 
 class Tracking(StrictModel):

@@ -228,9 +228,9 @@ def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
 
 
 @pytest.mark.parametrize("resources, expected", [
-    ({}, (0, False)),  # a CPU-only trial trains on its cores: in-process evaluation, between updates
-    ({"cpu": 4}, (0, False)),
-    ({"cpu": 4, "gpu": 0.25}, (3, True)),  # on a GPU: the trial's CPUs but the trainer's step the envs
+    ({}, (0, False)),  # one CPU: the envs step in-process, between updates (the cores train)
+    ({"cpu": 4}, (3, False)),  # the trial's CPUs but the trainer's step the envs, between updates
+    ({"cpu": 4, "gpu": 0.25}, (3, True)),  # on a GPU: beside the training
     ({"cpu": 1, "gpu": 1}, (0, True)),
     ({"cpu": 2.5, "gpu": 0.5, "eval_workers": 0}, (0, True)),
     ({"cpu": 8, "eval_workers": 2, "eval_in_background": True}, (2, True)),
