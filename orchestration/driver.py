@@ -307,9 +307,11 @@ def print_trial_table(sweep: Sweep) -> None:
         f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
     print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
     eval_workers, eval_in_background = spec.resources.evaluation()
+    evaluation = (f"{'in the background' if eval_in_background else 'between updates'} with "
+                  f"{counted(eval_workers, 'env worker') if eval_workers else 'its envs in-process'}")
     print(f"each trial (its seeds in one process): {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU, evaluated "
-          f"{'in the background' if eval_in_background else 'between updates'} with "
-          f"{counted(eval_workers, 'env worker') if eval_workers else 'its envs in-process'}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; retried up to {spec.max_failures} times")
+          f"{evaluation}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; "
+          f"retried up to {spec.max_failures} times")
     width = max(len(trial.run_name) for trial in sweep.trials)
     print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
     for index, group in enumerate(sweep.groups):
