@@ -240,4 +240,3 @@ def test_evaluation_settings_resolve_auto_from_the_resources(resources, expected
     from orchestration.spec import Resources
 
     assert Resources(**resources).evaluation() == expected
-
