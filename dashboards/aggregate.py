@@ -38,9 +38,10 @@ from dashboards.bootstrap import (
     mean_ci,
     mean_of_means,
 )
-from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, SweepRuns, TrialRun
-from dashboards.names import DEFAULT_VARIANT, env_sort_key, method_name, method_sort_key
+from dashboards.fetch import SweepRuns, TrialRun
+from dashboards.names import env_sort_key, method_name, method_sort_key
 from hiqc.errors import fail
+from hiqc.schema import DEFAULT_VARIANT, EVAL_TASK_METRICS, PROGRESS_METRIC
 
 StepSelection = Literal["final", "best"] | int
 

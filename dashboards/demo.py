@@ -22,9 +22,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, sqlite_database_path
-from dashboards.names import DEFAULT_VARIANT, ENV_DISPLAY_NAMES, METHOD_DISPLAY_NAMES
+from dashboards.fetch import sqlite_database_path
+from dashboards.names import ENV_DISPLAY_NAMES, METHOD_DISPLAY_NAMES
 from dashboards.paper import load_paper_table
+from hiqc.schema import (
+    CONFIG_ARTIFACT,
+    ENV_TAG,
+    EVAL_OVERALL_METRIC,
+    EVAL_TASK_METRICS,
+    FAILURE_TAG,
+    GIT_COMMIT_TAG,
+    METHOD_TAG,
+    OVERRIDES_TAG,
+    PROGRESS_METRIC,
+    RUN_KEY_TAG,
+    SEED_TAG,
+    SPEC_ARTIFACT,
+    SWEEP_TAG,
+    VARIANT_TAG,
+    VERSIONS_TAG,
+    axis_tag,
+    run_name,
+    train_metric,
+    variant_label,
+)
 
 EPISODES_PER_TASK = 50
 GAUSSIAN_POLICY_FACTOR = 0.6  # the paper: the flow policy beats a Gaussian one on every task
@@ -145,25 +166,24 @@ def _write_trial(
     from mlflow.entities import Metric, Param
 
     overrides_json = json.dumps(overrides, sort_keys=True)
-    variant = ",".join(f"{key}={value}" for key, value in sorted(overrides.items())) or DEFAULT_VARIANT
-    trial_key = hashlib.sha256(json.dumps([demo.experiment, method, env, seed, overrides_json]).encode()).hexdigest()
+    variant = variant_label({key: str(value) for key, value in overrides.items()})
+    run_key = hashlib.sha256(json.dumps([demo.experiment, method, env, seed, overrides_json]).encode()).hexdigest()
     tags = {
-        "hiqc.sweep": demo.experiment,
-        "hiqc.method": method,
-        "hiqc.env": env,
-        "hiqc.seed": str(seed),
-        "hiqc.trial_key": trial_key,
-        "hiqc.variant": variant,
-        "hiqc.overrides": overrides_json,
-        "hiqc.git_commit": GIT_COMMIT,
-        "hiqc.versions": json.dumps(VERSIONS, sort_keys=True),
+        SWEEP_TAG: demo.experiment,
+        METHOD_TAG: method,
+        ENV_TAG: env,
+        SEED_TAG: str(seed),
+        RUN_KEY_TAG: run_key,
+        VARIANT_TAG: variant,
+        OVERRIDES_TAG: overrides_json,
+        GIT_COMMIT_TAG: GIT_COMMIT,
+        VERSIONS_TAG: json.dumps(VERSIONS, sort_keys=True),
     }
     if axis is not None:
-        tags[f"hiqc.axis.{axis[0]}"] = axis[1]
+        tags[axis_tag(axis[0])] = axis[1]
     if status == "FAILED":
-        tags["hiqc.failure"] = "loss became NaN at step 412000"
-    name = f"{method}/{env}/s{seed}" + ("" if variant == DEFAULT_VARIANT else f"/{variant}")
-    run = client.create_run(experiment_id, tags=tags, run_name=name)
+        tags[FAILURE_TAG] = "loss became NaN at step 412000"
+    run = client.create_run(experiment_id, tags=tags, run_name=run_name(method, env, [seed], variant))
 
     last_step = demo.total_steps if status == "FINISHED" else demo.total_steps * 2 // 5
     seed_level = float(np.clip(target + rng.normal(0, 0.03 + 0.1 * target * (1 - target)), 0, 1))
@@ -174,10 +194,10 @@ def _write_trial(
         progress = 1 - np.exp(-step / (0.25 * demo.total_steps))
         rates = rng.binomial(EPISODES_PER_TASK, np.clip(task_levels * progress, 0, 1)) / EPISODES_PER_TASK
         metrics += [Metric(key, float(rate), 0, step) for key, rate in zip(EVAL_TASK_METRICS, rates)]
-        metrics.append(Metric("eval/overall_success", float(np.mean(rates)), 0, step))
+        metrics.append(Metric(EVAL_OVERALL_METRIC, float(np.mean(rates)), 0, step))
     for step in range(demo.log_every, last_step + 1, demo.log_every):
         loss = float(np.exp(-step / demo.total_steps) + rng.normal(0, 0.01))
-        metrics.append(Metric("train/value_loss", loss, 0, step))
+        metrics.append(Metric(train_metric("value_loss"), loss, 0, step))
         metrics.append(Metric(PROGRESS_METRIC, float(rng.normal(900, 30)), 0, step))
     config = {
         "method": method,
@@ -191,8 +211,8 @@ def _write_trial(
     client.log_batch(run.info.run_id, params=[Param(key, str(value)) for key, value in sorted(config.items())])
     for start in range(0, len(metrics), METRICS_PER_BATCH):
         client.log_batch(run.info.run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
-    client.log_text(run.info.run_id, json.dumps(config, indent=2, sort_keys=True), "config.json")
-    client.log_text(run.info.run_id, spec, "spec.yaml")
+    client.log_text(run.info.run_id, json.dumps(config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
+    client.log_text(run.info.run_id, spec, SPEC_ARTIFACT)
     if status != "RUNNING":
         client.set_terminated(run.info.run_id, status=status)
 

@@ -20,14 +20,24 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
-from dashboards.names import DEFAULT_VARIANT
 from hiqc.errors import fail
+from hiqc.schema import (
+    DEFAULT_VARIANT,
+    ENV_TAG,
+    EVAL_TASK_METRICS,
+    FAILURE_TAG,
+    GIT_COMMIT_TAG,
+    IDENTITY_TAGS,
+    METHOD_TAG,
+    PROGRESS_METRIC,
+    SEED_TAG,
+    SPEC_ARTIFACT,
+    SWEEP_TAG,
+    VARIANT_TAG,
+    VERSIONS_TAG,
+    axes_of_tags,
+)
 
-EVAL_TASK_METRICS: tuple[str, ...] = tuple(f"eval/task{task}_success" for task in range(1, 6))
-# Logged every log interval, so its last step is the run's last training step.
-PROGRESS_METRIC = "perf/steps_per_second"
-AXIS_TAG_PREFIX = "hiqc.axis."
-SPEC_ARTIFACT = "spec.yaml"
 # Where a sweep's embedded MLflow server keeps proxied artifacts: beside its SQLite file.
 SERVED_ARTIFACTS_DIR = "artifacts"
 
@@ -158,7 +168,7 @@ def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:
 
     if sweep and "'" in sweep:
         fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
-    filter_string = f"tags.`hiqc.sweep` = '{sweep}'" if sweep else ""
+    filter_string = f"tags.`{SWEEP_TAG}` = '{sweep}'" if sweep else ""
     page_token = None
     while True:
         page = client.search_runs(
@@ -179,31 +189,27 @@ def _parse_runs(raw_runs: list) -> tuple[list[TrialRun], list[str]]:
     trials, untagged = [], []
     for run in raw_runs:
         tags = run.data.tags
-        if not all(key in tags for key in ("hiqc.method", "hiqc.env", "hiqc.seed")):
+        if not all(key in tags for key in IDENTITY_TAGS):
             untagged.append(run.info.run_id)
             continue
         try:
-            seed = int(tags["hiqc.seed"])
+            seed = int(tags[SEED_TAG])
         except ValueError:
-            fail(f"run {run.info.run_id} has a non-integer hiqc.seed tag {tags['hiqc.seed']!r}")
+            fail(f"run {run.info.run_id} has a non-integer {SEED_TAG} tag {tags[SEED_TAG]!r}")
         trials.append(
             TrialRun(
                 run_id=run.info.run_id,
                 run_name=run.info.run_name or run.info.run_id,
                 status=run.info.status,
-                sweep=tags.get("hiqc.sweep", ""),
-                method=tags["hiqc.method"],
-                env=tags["hiqc.env"],
+                sweep=tags.get(SWEEP_TAG, ""),
+                method=tags[METHOD_TAG],
+                env=tags[ENV_TAG],
                 seed=seed,
-                variant=tags.get("hiqc.variant", DEFAULT_VARIANT),
-                axes={
-                    key[len(AXIS_TAG_PREFIX) :]: value
-                    for key, value in sorted(tags.items())
-                    if key.startswith(AXIS_TAG_PREFIX)
-                },
-                git_commit=tags.get("hiqc.git_commit"),
-                versions=_parse_versions(tags.get("hiqc.versions")),
-                failure=tags.get("hiqc.failure"),
+                variant=tags.get(VARIANT_TAG, DEFAULT_VARIANT),
+                axes=axes_of_tags(tags),
+                git_commit=tags.get(GIT_COMMIT_TAG),
+                versions=_parse_versions(tags.get(VERSIONS_TAG)),
+                failure=tags.get(FAILURE_TAG),
                 logged_metrics=frozenset(run.data.metrics),
             )
         )
@@ -216,7 +222,7 @@ def _parse_versions(raw: str | None) -> dict[str, str]:
     try:
         versions = json.loads(raw)
     except json.JSONDecodeError:
-        return {"(unparsable hiqc.versions tag)": raw}
+        return {f"(unparsable {VERSIONS_TAG} tag)": raw}
     return {str(name): str(version) for name, version in sorted(versions.items())}
 
 

@@ -36,8 +36,6 @@ AXIS_DISPLAY_NAMES: dict[str, str] = {
     "subgoal_steps": "subgoal steps c",
 }
 
-DEFAULT_VARIANT = "default"
-
 
 def method_name(method: str) -> str:
     return METHOD_DISPLAY_NAMES.get(method, method)

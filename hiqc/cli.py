@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from importlib.metadata import entry_points
 
 from hiqc.errors import HiqcError
+from hiqc.schema import OVERALL_RESULT, STEPS_PER_SECOND_METRIC
 
 
 def positive_int(text: str) -> int:
@@ -50,8 +51,8 @@ def cmd_train(args) -> int:
     with progress_bar(config["steps"]) as callbacks:
         results = train(config, out, callbacks=callbacks, progress=False, arrays=arrays)
     print(
-        f"final success: overall {results.get('overall', float('nan')):.3f} "
-        + " ".join(f"{k} {v:.2f}" for k, v in results.items() if k != "overall")
+        f"final success: overall {results.get(OVERALL_RESULT, float('nan')):.3f} "
+        + " ".join(f"{k} {v:.2f}" for k, v in results.items() if k != OVERALL_RESULT)
     )
     print(f"checkpoint and metrics in {out}")
     return 0
@@ -75,12 +76,12 @@ def progress_bar(total: int) -> Iterator:
         return bars[0]
 
     def on_metrics(step: int, metrics: dict) -> None:
-        postfix["train"] = f"{metrics['perf/steps_per_second']:.0f} steps/s"
+        postfix["train"] = f"{metrics[STEPS_PER_SECOND_METRIC]:.0f} steps/s"
         bar().set_postfix(postfix, refresh=False)
         bar().update(step - bar().n)
 
     def on_eval(step: int, results: dict) -> None:
-        postfix["eval"] = f"{results['overall']:.2f} at {step}"
+        postfix["eval"] = f"{results[OVERALL_RESULT]:.2f} at {step}"
         bar().set_postfix(postfix)
 
     try:

@@ -27,10 +27,10 @@ import numpy as np
 from hiqc.agents.base import Agent
 from hiqc.data import domain_of, env_name_of
 from hiqc.env_pool import LocalEnvs, WorkerEnvs, make_env
+from hiqc.schema import OVERALL_RESULT, TASK_IDS, task_result
 
 __all__ = ["Evaluator", "TASK_IDS", "evaluate_one_at_a_time", "make_env"]
 
-TASK_IDS = (1, 2, 3, 4, 5)
 # A maze env costs ~2 MB and ~30 ms to build, so the pool holds every episode. A manipulation env costs
 # ~150 MB and ~1 s, and its physics (~3-4 ms a step) outweighs a batched policy call many times over,
 # so a few envs per process keep the cores busy.
@@ -263,8 +263,8 @@ def episode_reset_seeds(seed: int, episodes: int) -> np.ndarray:
 
 
 def success_rates(task_ids, episode_tasks: np.ndarray, success: np.ndarray) -> dict[str, float]:
-    results = {f"task{task}": float(success[episode_tasks == task].mean()) for task in task_ids}
-    results["overall"] = float(np.mean([results[f"task{task}"] for task in task_ids]))
+    results = {task_result(task): float(success[episode_tasks == task].mean()) for task in task_ids}
+    results[OVERALL_RESULT] = float(np.mean([results[task_result(task)] for task in task_ids]))
     return results
 
 

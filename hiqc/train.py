@@ -31,6 +31,7 @@ from hiqc.data.dataset import Dataset
 from hiqc.data.sampler import sample_batch
 from hiqc.errors import fail
 from hiqc.runs import Callbacks, SeedGroup, SeedRun, stack_states
+from hiqc.schema import STEPS_PER_SECOND_METRIC, train_metric, val_metric
 
 
 @flax.struct.dataclass
@@ -228,15 +229,15 @@ class Training:
         step, total = group.step, self.config["steps"]
         diverged = []
         for index, run in enumerate(group.runs):
-            metrics = {f"train/{k}": v for k, v in group.values_of(train_metrics, index).items()}
-            metrics["perf/steps_per_second"] = steps_per_second
+            metrics = {train_metric(k): v for k, v in group.values_of(train_metrics, index).items()}
+            metrics[STEPS_PER_SECOND_METRIC] = steps_per_second
             try:
                 check_finite(step, metrics)
             except TrainingDiverged as error:
                 self.diverged[run.seed] = error
                 diverged.append(index)
                 continue
-            metrics.update({f"val/{k}": v for k, v in group.values_of(val_metrics, index).items()})
+            metrics.update({val_metric(k): v for k, v in group.values_of(val_metrics, index).items()})
             run.record_metrics(step, metrics)
         if self.progress:
             losses = ", ".join(f"{v:.4f}" for v in np.atleast_1d(train_metrics["total_loss"]))

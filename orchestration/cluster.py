@@ -41,6 +41,9 @@ PROJECT_ROOT = Path(__file__).resolve().parent.parent
 MLFLOW_START_TIMEOUT_S = 180.0
 MLFLOW_STOP_TIMEOUT_S = 30.0
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
+EMBEDDED_DATABASE = "mlflow.db"
+EMBEDDED_ARTIFACTS = "artifacts"
 
 
 def check_ray_address(address: str, option: str) -> str:
@@ -174,8 +177,8 @@ class MlflowServer:
 
     def __init__(self, directory: Path):
         self.directory = directory
-        self.database = directory / "mlflow.db"
-        self.artifacts = directory / "artifacts"
+        self.database = directory / EMBEDDED_DATABASE
+        self.artifacts = directory / EMBEDDED_ARTIFACTS
         self.port = free_port()
         self.url = f"http://{LOOPBACK}:{self.port}"
         self.process: subprocess.Popen | None = None
@@ -249,8 +252,8 @@ def server_answers(url: str) -> bool:
 def browse_command(directory: Path) -> str:
     """The command that serves an embedded sweep's results after the sweep has ended."""
     return (
-        f"mlflow server --backend-store-uri sqlite:///{directory / 'mlflow.db'} "
-        f"--artifacts-destination {directory / 'artifacts'} --host {LOOPBACK} --port 5000"
+        f"mlflow server --backend-store-uri sqlite:///{directory / EMBEDDED_DATABASE} "
+        f"--artifacts-destination {directory / EMBEDDED_ARTIFACTS} --host {LOOPBACK} --port 5000"
     )
 
 

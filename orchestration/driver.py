@@ -27,6 +27,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from hiqc.errors import fail
+from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG
 from orchestration import cluster, datasets
 from orchestration.progress import (
     Progress,
@@ -40,9 +41,6 @@ from orchestration.progress import (
 from orchestration.spec import Sweep, generation_size, parse_spec
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path, storage_root, write_text_atomically
 from orchestration.tracking import (
-    DIVERGED_PREFIX,
-    EVAL_OVERALL_METRIC,
-    FAILURE_TAG,
     DatasetRecord,
     client_for,
     dataset_record,
@@ -112,7 +110,7 @@ def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
     embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
     if embedded and cluster.server_answers(embedded):
         return embedded
-    database = sweep.directory / MLFLOW_DIR / "mlflow.db"
+    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
     return f"sqlite:///{database}" if database.is_file() else None
 
 
@@ -513,7 +511,9 @@ def print_trial_table(sweep: Sweep) -> None:
     elif isinstance(sweep.directory, StoreLocation):
         tracking = "none set (an object-store sweep needs mlflow.tracking_uri or --tracking-uri)"
     else:
-        tracking = f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / 'mlflow.db'}"
+        tracking = (
+            f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE}"
+        )
     print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
     eval_workers, eval_in_background = spec.resources.evaluation()
     evaluation = (

@@ -16,7 +16,7 @@ import heapq
 import time
 from pathlib import Path
 
-from orchestration.tracking import ATTEMPTS_TAG, PROGRESS_METRIC
+from hiqc.schema import ATTEMPTS_TAG, PROGRESS_METRIC
 
 # The wall-clock rate is taken over this many of the last log intervals.
 RATE_WINDOW = 10

@@ -38,10 +38,10 @@ from pydantic import (
 
 from hiqc import yaml_safe
 from hiqc.errors import HiqcError, fail
+from hiqc.schema import axis_value_label, run_name, variant_label
 from orchestration.storage import StoreLocation, storage_problem, storage_root
 
 DEFAULT_STORAGE = "~/hiqc-sweeps"
-DEFAULT_VARIANT = "default"
 # Keys a spec sets through its own fields, never through overrides.
 RESERVED_KEYS = {
     "method": "methods",
@@ -273,13 +273,11 @@ class Trial:
     def variant(self) -> str:
         """A short label of what distinguishes this trial from its sweep's other trials of the same
         method, env and seed: its grid values (the sweep-wide overrides are the same for all)."""
-        if not self.axes:
-            return DEFAULT_VARIANT
-        return ",".join(f"{key}={axis_value_label(value)}" for key, value in sorted(self.axes.items()))
+        return variant_label({key: axis_value_label(value) for key, value in self.axes.items()})
 
     @property
     def run_name(self) -> str:
-        return run_name_of(self, [self.seed])
+        return run_name(self.method, self.env, [self.seed], self.variant)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,13 +298,8 @@ class TrialGroup:
 
     @property
     def name(self) -> str:
-        return run_name_of(self.trials[0], self.seeds)
-
-
-def run_name_of(trial: Trial, seeds: list[int]) -> str:
-    """`<method>/<env>/s<seeds>[/<variant>]`: the run name of `trial` with its seed, or of its group."""
-    name = f"{trial.method}/{trial.env}/s{','.join(str(seed) for seed in seeds)}"
-    return f"{name}/{trial.variant}" if trial.axes else name
+        first = self.trials[0]
+        return run_name(first.method, first.env, self.seeds, first.variant)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,11 +349,6 @@ def repeated(items: list) -> Any:
             return item
         seen.add(item)
     return None
-
-
-def axis_value_label(value: Any) -> str:
-    """How a grid value appears in a variant label and an `hiqc.axis.<key>` tag: strings as is."""
-    return value if isinstance(value, str) else json.dumps(value)
 
 
 def generation_size(env: Environment) -> tuple[int, int]:

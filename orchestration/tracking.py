@@ -19,32 +19,41 @@ from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 from hiqc.errors import fail
-from orchestration.spec import Trial, axis_value_label, has_credentials
+from hiqc.schema import (
+    ATTEMPTS_TAG,
+    CONFIG_ARTIFACT,
+    DATASET_CONTEXT,
+    DATASET_CONTEXT_TAG,
+    DATASET_DIGEST_LENGTH,
+    ENV_TAG,
+    ERRORED_PREFIX,
+    EVAL_OVERALL_METRIC,
+    EXPERIMENT_KIND_TAG,
+    FAILURE_TAG,
+    GIT_COMMIT_TAG,
+    METHOD_TAG,
+    MODEL_TRAINING_KIND,
+    OVERRIDES_TAG,
+    PROGRESS_METRIC,
+    RUN_KEY_TAG,
+    SEED_TAG,
+    SOURCE_GIT_COMMIT_TAG,
+    SOURCE_TAGS,
+    SPEC_ARTIFACT,
+    SWEEP_TAG,
+    VARIANT_TAG,
+    VERSIONS_TAG,
+    axis_tag,
+    axis_value_label,
+    eval_metric,
+)
+from orchestration.spec import Trial, has_credentials
 
-TRIAL_KEY_TAG = "hiqc.trial_key"
-SWEEP_TAG = "hiqc.sweep"
-FAILURE_TAG = "hiqc.failure"
-AXIS_TAG_PREFIX = "hiqc.axis."
-ATTEMPTS_TAG = "hiqc.attempts"
-# MLflow's own tags: the experiment's kind (the UI opens a "Model training" experiment on its runs,
-# not on its GenAI page) and a run's source.
-EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
-MODEL_TRAINING_KIND = "custom_model_development"
-SOURCE_TAGS = {"mlflow.source.type": "JOB", "mlflow.source.name": "orchestration/trainable.py"}
-GIT_COMMIT_TAG = "mlflow.source.git.commit"
-DATASET_DIGEST_LENGTH = 16
-# Logged at every log interval and every evaluation: their last steps say where a run got to.
-PROGRESS_METRIC = "perf/steps_per_second"
-EVAL_OVERALL_METRIC = "eval/overall_success"
-CONFIG_ARTIFACT = "config.json"
-SPEC_ARTIFACT = "spec.yaml"
 VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
 # MLflow accepts at most this many params in one log_batch call.
 PARAMS_PER_BATCH = 100
 MAX_FAILURE_LENGTH = 500
 RUNS_PAGE_SIZE = 1000
-DIVERGED_PREFIX = "diverged: "
-ERRORED_PREFIX = "errored: "
 
 
 def redact_uri(uri: str) -> str:
@@ -99,11 +108,10 @@ class DatasetRecord:
 
     def as_input(self):
         from mlflow.entities import Dataset, DatasetInput, InputTag
-        from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
         return DatasetInput(
             Dataset(self.name, self.digest, self.source_type, self.source),
-            tags=[InputTag(MLFLOW_DATASET_CONTEXT, "train")],
+            tags=[InputTag(DATASET_CONTEXT_TAG, DATASET_CONTEXT)],
         )
 
 
@@ -146,19 +154,19 @@ def package_versions() -> dict[str, str]:
 def trial_tags(trial: Trial, commit: str) -> dict[str, str]:
     tags = {
         **SOURCE_TAGS,
-        GIT_COMMIT_TAG: commit.removesuffix("-dirty"),
+        SOURCE_GIT_COMMIT_TAG: commit.removesuffix("-dirty"),
         ATTEMPTS_TAG: "1",
         SWEEP_TAG: trial.sweep,
-        "hiqc.method": trial.method,
-        "hiqc.env": trial.env,
-        "hiqc.seed": str(trial.seed),
-        TRIAL_KEY_TAG: trial.key,
-        "hiqc.variant": trial.variant,
-        "hiqc.overrides": json.dumps(trial.overrides, sort_keys=True),
-        "hiqc.git_commit": commit,
-        "hiqc.versions": json.dumps(package_versions(), sort_keys=True),
+        METHOD_TAG: trial.method,
+        ENV_TAG: trial.env,
+        SEED_TAG: str(trial.seed),
+        RUN_KEY_TAG: trial.key,
+        VARIANT_TAG: trial.variant,
+        OVERRIDES_TAG: json.dumps(trial.overrides, sort_keys=True),
+        GIT_COMMIT_TAG: commit,
+        VERSIONS_TAG: json.dumps(package_versions(), sort_keys=True),
     }
-    tags.update({AXIS_TAG_PREFIX + key: axis_value_label(value) for key, value in trial.axes.items()})
+    tags.update({axis_tag(key): axis_value_label(value) for key, value in trial.axes.items()})
     return tags
 
 
@@ -174,7 +182,7 @@ def one_line(text: str) -> str:
 def find_run(client, experiment_id: str, key: str):
     """The run of trial `key`, or None. More than one would be a duplicate this module never makes."""
     runs = client.search_runs(
-        [experiment_id], filter_string=f"tags.`{TRIAL_KEY_TAG}` = '{key}'", order_by=["attributes.start_time ASC"]
+        [experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'", order_by=["attributes.start_time ASC"]
     )
     return runs[0] if runs else None
 
@@ -191,7 +199,7 @@ def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
             page_token=token,
         )
         for run in page:
-            runs.setdefault(run.data.tags.get(TRIAL_KEY_TAG), run)
+            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), run)
         token = page.token
         if not token:
             return runs
@@ -292,7 +300,7 @@ class TrialRun:
     def log_eval(self, step: int, results: dict[str, float]) -> None:
         if step <= self.last_eval_step:
             return
-        self.log_metrics(step, {f"eval/{task}_success": value for task, value in results.items()})
+        self.log_metrics(step, {eval_metric(result): value for result, value in results.items()})
         self.last_eval_step = step
 
     def log_metrics(self, step: int, metrics: dict[str, float]) -> None:

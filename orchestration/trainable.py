@@ -19,9 +19,10 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, train_metric
 from orchestration import datasets
 from orchestration.spec import Trial, TrialGroup
-from orchestration.tracking import DIVERGED_PREFIX, ERRORED_PREFIX, DatasetRecord, TrialRun, client_for
+from orchestration.tracking import DatasetRecord, TrialRun, client_for
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.
 GPU_MEMORY_HEADROOM = 0.9
@@ -110,11 +111,11 @@ def seed_callbacks(seed: SeedProgress, seeds: list[SeedProgress], directory: Pat
     def on_metrics(step: int, metrics: dict) -> None:
         seed.run.log_train(step, metrics)
         seed.trained_to = step
-        seed.latest["total_loss"] = metrics["train/total_loss"]
+        seed.latest["total_loss"] = metrics[train_metric("total_loss")]
 
     def on_eval(step: int, results: dict) -> None:
         seed.run.log_eval(step, results)
-        seed.latest["overall_success"] = results["overall"]
+        seed.latest["overall_success"] = results[OVERALL_RESULT]
         seed.evaluated_at = step
         at_step = [other for other in seeds if other.trained_to >= step and other.evaluated_at <= step]
         if all(other.evaluated_at == step for other in at_step):

@@ -38,6 +38,7 @@ from test_sweep_run import (
     wait_for,
 )
 
+from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
 from orchestration.spec import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
@@ -176,7 +177,7 @@ def head_only_stitch(tmp_path_factory) -> Path:
 
 def trained_past(tracking_uri: str, run_name: str, step: int) -> bool:
     runs = [run for run in runs_of(tracking_uri, "isolated") if run.info.run_name == run_name]
-    return bool(runs) and max(steps(tracking_uri, runs[0].info.run_id, "perf/steps_per_second"), default=0) > step
+    return bool(runs) and max(steps(tracking_uri, runs[0].info.run_id, STEPS_PER_SECOND_METRIC), default=0) > step
 
 
 def backend_runs(postgres: Postgres, experiment: str) -> dict[str, list[str]]:
@@ -189,11 +190,11 @@ def backend_runs(postgres: Postgres, experiment: str) -> dict[str, list[str]]:
     query = sqlalchemy.text(
         "SELECT tags.value, runs.run_uuid FROM runs JOIN tags ON tags.run_uuid = runs.run_uuid "
         "JOIN experiments ON experiments.experiment_id = runs.experiment_id "
-        "WHERE tags.key = 'hiqc.trial_key' AND experiments.name = :name"
+        "WHERE tags.key = :key AND experiments.name = :name"
     )
     try:
         with engine.connect() as connection:
-            rows = connection.execute(query, {"name": experiment}).all()
+            rows = connection.execute(query, {"key": RUN_KEY_TAG, "name": experiment}).all()
     finally:
         engine.dispose()
     found: dict[str, list[str]] = {}
@@ -265,7 +266,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     # The memory share of a 0.5 GPU trial, printed by the trial's own process.
     assert f"trial {fetched.run_name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.450" in output
 
-    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(tracking.url, "isolated")}
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
     assert {key: len(ids) for key, ids in backend_runs(postgres, "isolated").items()} == {
         fetched.key: 1,
@@ -273,9 +274,13 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     }
     good = runs[fetched.key]
     assert good.info.status == "FINISHED", good.data.tags
-    for metric, every in (("train/total_loss", 250), ("perf/steps_per_second", 250), ("eval/overall_success", 1000)):
+    for metric, every in (
+        (train_metric("total_loss"), 250),
+        (STEPS_PER_SECOND_METRIC, 250),
+        (EVAL_OVERALL_METRIC, 1000),
+    ):
         assert steps(tracking.url, good.info.run_id, metric) == list(range(every, KILLABLE["steps"] + 1, every)), metric
-    failure = runs[missing.key].data.tags["hiqc.failure"]
+    failure = runs[missing.key].data.tags[FAILURE_TAG]
     assert runs[missing.key].info.status == "FAILED"
     assert failure.startswith("errored: HiqcError: dataset file") and str(head_only_stitch) in failure, failure
 
@@ -308,7 +313,9 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
         "sweep", "resume", "isolated", "--storage", storage, "--address", isolated_cluster["gcs"], env=env
     )
     assert resumed_run.returncode == 1 and "resuming from its checkpoint" not in resumed_run.stdout + resumed_run.stderr
-    assert steps(tracking.url, good.info.run_id, "train/total_loss") == list(range(250, KILLABLE["steps"] + 1, 250))
+    assert steps(tracking.url, good.info.run_id, train_metric("total_loss")) == list(
+        range(250, KILLABLE["steps"] + 1, 250)
+    )
 
     report = hiqc(
         "report", "--experiment", "isolated", "--tracking-uri", tracking.url, "--out", str(tmp_path / "report"), env=env

@@ -21,9 +21,28 @@ from dashboards import cli
 from dashboards.aggregate import FAILED, MISSING, NO_EVAL, RUNNING, USED, Column, build_table
 from dashboards.compare import compare_columns
 from dashboards.fetch import load_sweep
+from hiqc.schema import (
+    CONFIG_ARTIFACT,
+    ENV_TAG,
+    EVAL_OVERALL_METRIC,
+    EVAL_TASK_METRICS,
+    FAILURE_TAG,
+    GIT_COMMIT_TAG,
+    METHOD_TAG,
+    OVERRIDES_TAG,
+    PROGRESS_METRIC,
+    RUN_KEY_TAG,
+    SEED_TAG,
+    SPEC_ARTIFACT,
+    SWEEP_TAG,
+    VARIANT_TAG,
+    VERSIONS_TAG,
+    axis_tag,
+    train_metric,
+)
 
 ANTMAZE, SCENE = "antmaze-large-navigate-v0", "scene-play-v0"
-TASKS = [f"eval/task{task}_success" for task in range(1, 6)]
+TASKS = list(EVAL_TASK_METRICS)
 FINAL_STEP = 1000
 R = 10_000
 
@@ -55,7 +74,7 @@ def run_score(score: float) -> float:
     return float(np.mean(task_values(score)))
 
 
-def log_trial(
+def log_run(
     client,
     experiment_id,
     method,
@@ -74,19 +93,19 @@ def log_trial(
     overrides = {} if variant == "default" else dict([variant.split("=")])
     overrides_json = json.dumps(overrides, sort_keys=True)
     tags = {
-        "hiqc.sweep": sweep,
-        "hiqc.method": method,
-        "hiqc.env": env,
-        "hiqc.seed": str(seed),
-        "hiqc.trial_key": hashlib.sha256(f"{sweep}{method}{env}{seed}{overrides_json}".encode()).hexdigest()[:16],
-        "hiqc.variant": variant,
-        "hiqc.overrides": overrides_json,
-        "hiqc.git_commit": "abc1234",
-        "hiqc.versions": json.dumps({"jax": "0.7.2", "mlflow": "3.18.0", "hiqc": "0.1.0"}, sort_keys=True),
-        **{f"hiqc.axis.{key}": value for key, value in (axes or {}).items()},
+        SWEEP_TAG: sweep,
+        METHOD_TAG: method,
+        ENV_TAG: env,
+        SEED_TAG: str(seed),
+        RUN_KEY_TAG: hashlib.sha256(f"{sweep}{method}{env}{seed}{overrides_json}".encode()).hexdigest()[:16],
+        VARIANT_TAG: variant,
+        OVERRIDES_TAG: overrides_json,
+        GIT_COMMIT_TAG: "abc1234",
+        VERSIONS_TAG: json.dumps({"jax": "0.7.2", "mlflow": "3.18.0", "hiqc": "0.1.0"}, sort_keys=True),
+        **{axis_tag(key): value for key, value in (axes or {}).items()},
     }
     if failure:
-        tags["hiqc.failure"] = failure
+        tags[FAILURE_TAG] = failure
     suffix = "" if variant == "default" else f"/{variant}"
     run_id = client.create_run(experiment_id, tags=tags, run_name=f"{method}/{env}/s{seed}{suffix}").info.run_id
     from mlflow.entities import Metric, Param
@@ -97,14 +116,14 @@ def log_trial(
     for step, score in scores_by_step.items():
         values = task_values(score)
         metrics += [Metric(key, value, 0, step) for key, value in zip(TASKS, values)]
-        metrics.append(Metric("eval/overall_success", float(np.mean(values)), 0, step))
+        metrics.append(Metric(EVAL_OVERALL_METRIC, float(np.mean(values)), 0, step))
     last_step = max(scores_by_step)
     for step in range(250, last_step + 1, 250):
-        metrics += [Metric("train/value_loss", 1.0 / step, 0, step), Metric("perf/steps_per_second", 900.0, 0, step)]
+        metrics += [Metric(train_metric("value_loss"), 1.0 / step, 0, step), Metric(PROGRESS_METRIC, 900.0, 0, step)]
     client.log_batch(run_id, metrics=metrics, params=[Param(key, str(value)) for key, value in config.items()])
-    client.log_text(run_id, json.dumps({"method": method}), "config.json")
+    client.log_text(run_id, json.dumps({"method": method}), CONFIG_ARTIFACT)
     if log_spec:
-        client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", "spec.yaml")
+        client.log_text(run_id, f"name: {sweep}\nmethods: [gcbc, hiql, hiqc]\nseeds: [0, 1, 2]\n", SPEC_ARTIFACT)
     if status != "RUNNING":
         client.set_terminated(run_id, status=status)
     return run_id
@@ -127,7 +146,7 @@ def store(tmp_path_factory):
     for (method, env, variant), scores in FINAL_SCORES.items():
         axes = {"chunk_size": variant.split("=")[1]} if variant.startswith("chunk_size") else None
         for seed, final in scores.items():
-            log_trial(
+            log_run(
                 client,
                 experiment_id,
                 method,
@@ -137,8 +156,8 @@ def store(tmp_path_factory):
                 variant=variant,
                 axes=axes,
             )
-    log_trial(client, experiment_id, "gcbc", ANTMAZE, 2, {1: 0.0, 500: 0.2}, status="RUNNING")
-    log_trial(
+    log_run(client, experiment_id, "gcbc", ANTMAZE, 2, {1: 0.0, 500: 0.2}, status="RUNNING")
+    log_run(
         client,
         experiment_id,
         "hiqc",
@@ -151,21 +170,21 @@ def store(tmp_path_factory):
     client.create_run(experiment_id, run_name="someone's notebook run")  # no hiqc tags
 
     no_finished = client.create_experiment("nothing-finished", artifact_location=(root / "a2").as_uri())
-    log_trial(client, no_finished, "gcbc", ANTMAZE, 0, {1: 0.0}, status="RUNNING", sweep="nothing-finished")
-    log_trial(client, no_finished, "gcbc", ANTMAZE, 1, {1: 0.0}, status="FAILED", sweep="nothing-finished")
+    log_run(client, no_finished, "gcbc", ANTMAZE, 0, {1: 0.0}, status="RUNNING", sweep="nothing-finished")
+    log_run(client, no_finished, "gcbc", ANTMAZE, 1, {1: 0.0}, status="FAILED", sweep="nothing-finished")
 
     broken = client.create_experiment("metric-missing", artifact_location=(root / "a3").as_uri())
-    log_trial(client, broken, "gcbc", ANTMAZE, 0, {1: 0.1, FINAL_STEP: 0.5}, sweep="metric-missing")
-    bad_id = log_trial(client, broken, "gcbc", ANTMAZE, 1, {1: 0.1}, sweep="metric-missing")
+    log_run(client, broken, "gcbc", ANTMAZE, 0, {1: 0.1, FINAL_STEP: 0.5}, sweep="metric-missing")
+    bad_id = log_run(client, broken, "gcbc", ANTMAZE, 1, {1: 0.1}, sweep="metric-missing")
     client.delete_run(bad_id)  # soft-deleted runs are not read
     bad = client.create_run(
         broken,
         tags={
-            "hiqc.method": "gcbc",
-            "hiqc.env": ANTMAZE,
-            "hiqc.seed": "2",
-            "hiqc.variant": "default",
-            "hiqc.sweep": "metric-missing",
+            METHOD_TAG: "gcbc",
+            ENV_TAG: ANTMAZE,
+            SEED_TAG: "2",
+            VARIANT_TAG: "default",
+            SWEEP_TAG: "metric-missing",
         },
         run_name=f"gcbc/{ANTMAZE}/s2",
     ).info.run_id
@@ -175,7 +194,7 @@ def store(tmp_path_factory):
 
     duplicated = client.create_experiment("duplicated", artifact_location=(root / "a4").as_uri())
     for sweep in ("first", "second"):
-        log_trial(client, duplicated, "gcbc", ANTMAZE, 0, {FINAL_STEP: 0.5}, sweep=sweep, log_spec=sweep == "first")
+        log_run(client, duplicated, "gcbc", ANTMAZE, 0, {FINAL_STEP: 0.5}, sweep=sweep, log_spec=sweep == "first")
     return uri
 
 
@@ -389,7 +408,7 @@ def test_one_sweep_of_a_shared_experiment_can_be_picked(store):
 
 def test_final_step_must_be_the_runs_last_step():
     from dashboards.aggregate import select_score
-    from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, TrialRun
+    from dashboards.fetch import TrialRun
 
     evals = {key: ((1, 0.1), (500, 0.4)) for key in EVAL_TASK_METRICS}
     run = TrialRun(

@@ -11,8 +11,9 @@ import pytest
 from PIL import Image
 
 from dashboards.browser import CHROMIUM, open_in_chromium
-from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, SweepRuns, TrialRun
+from dashboards.fetch import SweepRuns, TrialRun
 from dashboards.report import write_report
+from hiqc.schema import EVAL_TASK_METRICS, PROGRESS_METRIC
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.is_file(), reason=f"no Chromium at {CHROMIUM} (apt-get install chromium)")
 

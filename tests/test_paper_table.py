@@ -7,10 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from dashboards.fetch import EVAL_TASK_METRICS, PROGRESS_METRIC, SweepRuns, TrialRun
+from dashboards.fetch import SweepRuns, TrialRun
 from dashboards.names import ENV_DISPLAY_NAMES
 from dashboards.paper import ABOVE, BELOW, REPRODUCED, compare_with_paper, load_paper_table
 from dashboards.report import write_report
+from hiqc.schema import EVAL_TASK_METRICS, PROGRESS_METRIC
 
 PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "hiqc.tex"
 # The paper's column headers, in its order, as registry method names.

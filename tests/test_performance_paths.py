@@ -19,6 +19,7 @@ from hiqc.data.sampler import sample_batch
 from hiqc.evaluate import Evaluator, evaluate_one_at_a_time, per_episode
 from hiqc.registry import METHODS, resolve
 from hiqc.runs import seed_state
+from hiqc.schema import train_metric, val_metric
 from hiqc.train import Callbacks, gradient_step, init_state, init_states, make_agent, make_update, train, train_seeds
 
 # bench/ is not an installed package; its baseline sampler is imported from the repository root.
@@ -144,8 +145,12 @@ def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arr
         group, single = history(tmp_path / f"group{seed}"), history(tmp_path / f"alone{seed}")
         assert sorted(group) == sorted(single) == [20, 40, 60, 80]
         for step in group:
-            np.testing.assert_allclose(group[step]["train/total_loss"], single[step]["train/total_loss"], rtol=1e-4)
-            np.testing.assert_allclose(group[step]["val/total_loss"], single[step]["val/total_loss"], rtol=1e-4)
+            np.testing.assert_allclose(
+                group[step][train_metric("total_loss")], single[step][train_metric("total_loss")], rtol=1e-4
+            )
+            np.testing.assert_allclose(
+                group[step][val_metric("total_loss")], single[step][val_metric("total_loss")], rtol=1e-4
+            )
         assert sorted(history(tmp_path / f"group{seed}", "eval")) == [40, 80]
         assert json.loads((tmp_path / f"group{seed}" / "config.json").read_text())["seed"] == seed
         assert (tmp_path / f"group{seed}" / "checkpoint" / "checkpoint.msgpack").exists()
@@ -172,7 +177,7 @@ def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, 
         a, b = history(tmp_path / f"s{seed}"), history(tmp_path / f"r{seed}")
         assert sorted(a) == sorted(b) == [20, 40, 60, 80]
         np.testing.assert_allclose(
-            [a[s]["train/total_loss"] for s in a], [b[s]["train/total_loss"] for s in a], rtol=1e-4
+            [a[s][train_metric("total_loss")] for s in a], [b[s][train_metric("total_loss")] for s in a], rtol=1e-4
         )
 
 

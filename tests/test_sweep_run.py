@@ -26,6 +26,19 @@ from pathlib import Path
 import pytest
 import yaml
 
+from hiqc.schema import (
+    EVAL_OVERALL_METRIC,
+    FAILURE_TAG,
+    OVERALL_RESULT,
+    RUN_KEY_TAG,
+    STEPS_PER_SECOND_METRIC,
+    TASK_IDS,
+    VARIANT_TAG,
+    axis_tag,
+    eval_metric,
+    task_result,
+    train_metric,
+)
 from orchestration.spec import load_spec
 
 pytestmark = pytest.mark.slow
@@ -114,16 +127,16 @@ def assert_one_finished_run_per_trial(tracking_uri: str, spec_path: Path) -> dic
     """Exactly one FINISHED run per trial, each with every step logged once; returns runs by trial key."""
     sweep = load_spec(spec_path)
     runs = runs_of(tracking_uri, sweep.experiment)
-    by_key = {run.data.tags["hiqc.trial_key"]: run for run in runs}
+    by_key = {run.data.tags[RUN_KEY_TAG]: run for run in runs}
     assert len(runs) == len(by_key) == len(sweep.trials) and set(by_key) == {trial.key for trial in sweep.trials}
     for trial in sweep.trials:
         every, evals, total = trial.config["log_every"], trial.config["eval_every"], trial.config["steps"]
         run = by_key[trial.key]
-        assert run.info.status == "FINISHED", (trial.run_name, run.info.status, run.data.tags.get("hiqc.failure"))
-        assert steps(tracking_uri, run.info.run_id, "train/total_loss") == list(range(every, total + 1, every))
-        assert steps(tracking_uri, run.info.run_id, "perf/steps_per_second") == list(range(every, total + 1, every))
-        for task in ("task1", "task2", "task3", "task4", "task5", "overall"):
-            assert steps(tracking_uri, run.info.run_id, f"eval/{task}_success") == list(range(evals, total + 1, evals))
+        assert run.info.status == "FINISHED", (trial.run_name, run.info.status, run.data.tags.get(FAILURE_TAG))
+        assert steps(tracking_uri, run.info.run_id, train_metric("total_loss")) == list(range(every, total + 1, every))
+        assert steps(tracking_uri, run.info.run_id, STEPS_PER_SECOND_METRIC) == list(range(every, total + 1, every))
+        for task in (*map(task_result, TASK_IDS), OVERALL_RESULT):
+            assert steps(tracking_uri, run.info.run_id, eval_metric(task)) == list(range(evals, total + 1, evals))
     return by_key
 
 
@@ -256,6 +269,8 @@ def smoke(tmp_path_factory):
 def test_smoke_sweep_end_to_end_on_local_ray(smoke):
     """The smoke sweep's runs, tags, params, artifacts and dataset inputs, its compact event log, and
     the local Ray and MLflow server gone afterwards."""
+    # The tags, metrics and artifacts by their persisted names (docs/tracking.md), written out: a renamed
+    # constant in hiqc/schema.py must not change what the stores hold.
     spec_path, sweep, result = smoke
     tmp_path = spec_path.parent
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
@@ -479,20 +494,20 @@ def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(
         assert not path.is_file() or password.encode() not in path.read_bytes(), path
     assert json.loads((sweep.directory / "sweep.json").read_text())["tracking_uri"] == mlflow_server
 
-    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(mlflow_server, "two-node")}
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(mlflow_server, "two-node")}
     assert len(runs) == 2
     for run in runs.values():
         assert not any(password in value for value in [*run.data.params.values(), *run.data.tags.values()])
     good, diverged = sorted(sweep.trials, key=lambda trial: trial.config["lr"])
     assert runs[good.key].info.status == "FINISHED"
-    assert steps(mlflow_server, runs[good.key].info.run_id, "eval/overall_success") == [1000]
-    assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags["hiqc.variant"] == "lr=1e+30"
-    assert runs[diverged.key].data.tags["hiqc.axis.lr"] == "1e+30"
-    assert runs[diverged.key].data.tags["hiqc.failure"].startswith("diverged: loss became non-finite at step 250")
+    assert steps(mlflow_server, runs[good.key].info.run_id, EVAL_OVERALL_METRIC) == [1000]
+    assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags[VARIANT_TAG] == "lr=1e+30"
+    assert runs[diverged.key].data.tags[axis_tag("lr")] == "1e+30"
+    assert runs[diverged.key].data.tags[FAILURE_TAG].startswith("diverged: loss became non-finite at step 250")
     # One attempt only: a retry would have printed its own line (or Ray's "[repeated ...]" count).
     lines = [line for line in output.splitlines() if f"({diverged.key}) diverged" in line]
     assert len(lines) == 1 and "repeated" not in lines[0], lines
-    assert steps(mlflow_server, runs[diverged.key].info.run_id, "perf/steps_per_second") == []
+    assert steps(mlflow_server, runs[diverged.key].info.run_id, STEPS_PER_SECOND_METRIC) == []
 
     # A client without the cluster's token is refused, with one line and nothing started.
     no_token = base_env(RAY_AUTH_MODE="token", HOME=str(tmp_path))  # no RAY_AUTH_TOKEN, no ~/.ray/auth_token
@@ -570,7 +585,7 @@ def trial_worker_pid(dashboard: str) -> int | None:
 def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: str | None = None) -> bool:
     for run in runs_of(tracking_uri, experiment):
         if run_name is None or run.info.run_name == run_name:
-            if max(steps(tracking_uri, run.info.run_id, "eval/overall_success"), default=0) >= step:
+            if max(steps(tracking_uri, run.info.run_id, EVAL_OVERALL_METRIC), default=0) >= step:
                 return True
     return False
 
@@ -637,7 +652,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
             driver.kill()
             driver.wait()
     (run,) = runs_of(mlflow_server, "killed-trial")
-    assert run.info.status == "FAILED" and run.data.tags["hiqc.failure"].startswith("errored: "), run.data.tags
+    assert run.info.status == "FAILED" and run.data.tags[FAILURE_TAG].startswith("errored: "), run.data.tags
 
     result = hiqc(
         "sweep",
@@ -656,7 +671,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     (rerun_from,) = resumed_steps(output, trial.key)
     assert retried[0] < rerun_from < training["steps"]
     (run,) = assert_one_finished_run_per_trial(mlflow_server, spec_path).values()
-    assert "hiqc.failure" not in run.data.tags
+    assert FAILURE_TAG not in run.data.tags
     assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
 
 
@@ -738,7 +753,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
     assert line.split()[:3] == ["interrupted", "(no", "driver)"], shown.stdout
     before = {run.info.run_name: run for run in runs_of(store, "killed-driver")}
     assert before[first.run_name].info.status == "FINISHED" and before[second.run_name].info.status == "RUNNING"
-    first_history = steps(store, before[first.run_name].info.run_id, "train/total_loss")
+    first_history = steps(store, before[first.run_name].info.run_id, train_metric("total_loss"))
 
     result = hiqc(
         "sweep",
@@ -759,6 +774,6 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
     assert resumed_steps(output, first.key) == []
     by_key = assert_one_finished_run_per_trial(store, spec_path)
     assert by_key[first.key].info.end_time == before[first.run_name].info.end_time
-    assert steps(store, by_key[first.key].info.run_id, "train/total_loss") == first_history
+    assert steps(store, by_key[first.key].info.run_id, train_metric("total_loss")) == first_history
     assert processes_mentioning(str(sweep.directory)) == []
     assert not any(scratch_dir(trial.key).exists() for trial in sweep.trials)

@@ -35,9 +35,21 @@ from test_sweep_run import (  # noqa: F401 (dataset_dir is a fixture)
     write_spec,
 )
 
+from hiqc.schema import (
+    EVAL_OVERALL_METRIC,
+    FAILURE_TAG,
+    OVERALL_RESULT,
+    RUN_KEY_TAG,
+    SEED_TAG,
+    STEPS_PER_SECOND_METRIC,
+    TASK_IDS,
+    VARIANT_TAG,
+    task_result,
+    train_metric,
+)
 from orchestration.spec import load_spec
 
-TASKS = ("task1", "task2", "task3", "task4", "task5")
+TASKS = tuple(map(task_result, TASK_IDS))
 
 
 class ScriptedTraining:
@@ -70,9 +82,11 @@ class ScriptedTraining:
                         f"loss became non-finite at step {step} (train/total_loss)"
                     )
                 else:
-                    callbacks[index].on_metrics(step, {"train/total_loss": 1.0 / step, "perf/steps_per_second": 100.0})
+                    callbacks[index].on_metrics(
+                        step, {train_metric("total_loss"): 1.0 / step, STEPS_PER_SECOND_METRIC: 100.0}
+                    )
             for index in (index for index in training if seeds[index] not in diverged):
-                callbacks[index].on_eval(step, {**{task: 0.5 for task in TASKS}, "overall": 0.5})
+                callbacks[index].on_eval(step, {**{task: 0.5 for task in TASKS}, OVERALL_RESULT: 0.5})
                 metas[index].parent.mkdir(parents=True, exist_ok=True)
                 metas[index].write_text(json.dumps({"step": step}))
                 callbacks[index].on_checkpoint(step, metas[index].parent / "checkpoint.msgpack")
@@ -80,7 +94,7 @@ class ScriptedTraining:
                 raise RuntimeError("the worker was lost")
         if diverged:
             raise TrainingDiverged("; ".join(f"seed {seed}: {err}" for seed, err in diverged.items()), by_seed=diverged)
-        return [{"overall": 0.5} for _ in seeds]
+        return [{OVERALL_RESULT: 0.5} for _ in seeds]
 
 
 def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tmp_path, monkeypatch, capsys):
@@ -129,9 +143,9 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     for _, kept in reports:
         saved = sorted(path.parent.parent.name for path in kept.rglob("checkpoint.json"))
         assert saved == sorted(trial.key for trial in group.trials)
-    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(store, sweep.experiment)}
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
     assert len(runs) == 2 and {run.info.status for run in runs.values()} == {"FAILED"}
-    assert all(run.data.tags["hiqc.failure"] == "errored: RuntimeError: the worker was lost" for run in runs.values())
+    assert all(run.data.tags[FAILURE_TAG] == "errored: RuntimeError: the worker was lost" for run in runs.values())
 
     # The retry resumes both seeds from the step-1000 checkpoint; seed 1 then diverges alone at 1500.
     retry = ScriptedTraining(steps=(500, 1000, 1500, 2000), diverges={1: 1500})
@@ -149,16 +163,16 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     assert [metrics["step"] for metrics, _ in reports] == [500, 1000, 1500, 2000]
     assert reports[-1][0] == {"step": 2000, "mean_total_loss": 1.0 / 2000, "mean_overall_success": 0.5}
 
-    runs = {run.data.tags["hiqc.trial_key"]: run for run in runs_of(store, sweep.experiment)}
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
     good, diverged = (runs[trial.key] for trial in group.trials)
-    assert good.info.status == "FINISHED" and "hiqc.failure" not in good.data.tags
+    assert good.info.status == "FINISHED" and FAILURE_TAG not in good.data.tags
     assert diverged.info.status == "FAILED"
-    assert diverged.data.tags["hiqc.failure"] == "diverged: loss became non-finite at step 1500 (train/total_loss)"
-    assert steps(store, good.info.run_id, "train/total_loss") == [500, 1000, 1500, 2000]
-    assert steps(store, diverged.info.run_id, "train/total_loss") == [500, 1000]
-    assert steps(store, good.info.run_id, "eval/overall_success") == [500, 1000, 1500, 2000]
+    assert diverged.data.tags[FAILURE_TAG] == "diverged: loss became non-finite at step 1500 (train/total_loss)"
+    assert steps(store, good.info.run_id, train_metric("total_loss")) == [500, 1000, 1500, 2000]
+    assert steps(store, diverged.info.run_id, train_metric("total_loss")) == [500, 1000]
+    assert steps(store, good.info.run_id, EVAL_OVERALL_METRIC) == [500, 1000, 1500, 2000]
     for trial, run in zip(group.trials, (good, diverged)):
-        assert (run.info.run_name, run.data.tags["hiqc.seed"]) == (trial.run_name, str(trial.seed))
+        assert (run.info.run_name, run.data.tags[SEED_TAG]) == (trial.run_name, str(trial.seed))
     assert not scratch_dir(group.key).exists()
 
 
@@ -233,12 +247,12 @@ def test_a_killed_group_of_seeds_is_retried_from_both_checkpoints_on_local_ray(t
     for trial in group.trials:
         tags = by_key[trial.key].data.tags
         assert by_key[trial.key].info.run_name == trial.run_name == f"gcbc/{POINTMAZE}/s{trial.seed}"
-        assert (tags["hiqc.seed"], tags["hiqc.trial_key"], tags["hiqc.variant"]) == (
+        assert (tags[SEED_TAG], tags[RUN_KEY_TAG], tags[VARIANT_TAG]) == (
             str(trial.seed),
             trial.key,
             "default",
         )
-        assert "hiqc.failure" not in tags
+        assert FAILURE_TAG not in tags
     status = hiqc("sweep", "status", "grouped-seeds", "--storage", str(tmp_path / "sweeps"), env=base_env())
     assert status.returncode == 0 and "sweep grouped-seeds: 2 finished" in status.stdout, status.stdout + status.stderr
     assert processes_mentioning(str(sweep.directory)) == []

@@ -9,6 +9,7 @@ from conftest import POINTMAZE, TINY
 
 from hiqc.data import to_device
 from hiqc.registry import resolve
+from hiqc.schema import train_metric
 from hiqc.train import Callbacks, TrainingDiverged, init_state, make_agent, make_update, train
 
 
@@ -31,7 +32,7 @@ def small_config(method="hiql", **overrides):
 
 def loss_history(run_dir):
     lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    return {line["step"]: line["train/total_loss"] for line in lines if line["kind"] == "train"}
+    return {line["step"]: line[train_metric("total_loss")] for line in lines if line["kind"] == "train"}
 
 
 def test_resumed_run_continues_with_exactly_the_same_losses(tmp_path, pointmaze_arrays):
