@@ -11,10 +11,10 @@ A run's score at an evaluation step is its success averaged over the env's five 
 A cell (task x column) is the mean over seeds of the scores of its FINISHED runs, with a 95%
 percentile-bootstrap interval over seeds. A column is a method together with the variant of its
 overrides, so an ablation (``hiqc`` with ``policy=gaussian``) is a column of its own. Every expected
-trial of a cell is accounted for by exactly one status: used, running, failed, killed, no evaluation
-at the selected step, or missing (no run at all). Only "used" trials enter a mean.
+run of a cell is accounted for by exactly one status: used, running, failed, killed, no evaluation
+at the selected step, or missing (no run at all). Only "used" runs enter a mean.
 
-Expected trials: a default-variant column is expected on every task and seed that any default-variant
+Expected runs: a default-variant column is expected on every task and seed that any default-variant
 run of the sweep has; a column of another variant (an ablation or a grid point, usually run on fewer
 tasks or seeds) only on the tasks and seeds it has runs for.
 """
@@ -38,23 +38,23 @@ from dashboards.bootstrap import (
     mean_ci,
     mean_of_means,
 )
-from dashboards.fetch import SweepRuns, TrialRun
+from dashboards.fetch import RunRecord, SweepRuns
 from dashboards.names import env_sort_key, method_name, method_sort_key
 from hiqc.errors import fail
 from hiqc.schema import DEFAULT_VARIANT, EVAL_TASK_METRICS, PROGRESS_METRIC
 
 StepSelection = Literal["final", "best"] | int
 
-# Trial statuses, in the order they are shown.
+# Run statuses, in the order they are shown.
 USED = "used"
 RUNNING = "running"
 FAILED = "failed"
 KILLED = "killed"
 NO_EVAL = "no eval at step"
 MISSING = "missing"
-TRIAL_STATUSES: tuple[str, ...] = (USED, RUNNING, FAILED, KILLED, NO_EVAL, MISSING)
+RUN_STATUSES: tuple[str, ...] = (USED, RUNNING, FAILED, KILLED, NO_EVAL, MISSING)
 
-_MLFLOW_STATUS_TO_TRIAL_STATUS = {"RUNNING": RUNNING, "SCHEDULED": RUNNING, "FAILED": FAILED, "KILLED": KILLED}
+_MLFLOW_STATUS_TO_RUN_STATUS = {"RUNNING": RUNNING, "SCHEDULED": RUNNING, "FAILED": FAILED, "KILLED": KILLED}
 
 
 @dataclass(frozen=True, order=True)
@@ -81,14 +81,14 @@ class Column:
 class RunIssue:
     """A run that exists but does not enter the table, and why."""
 
-    run: TrialRun
+    run: RunRecord
     status: str
     detail: str
 
 
 @dataclass(frozen=True)
 class Cell:
-    """One task x column: the used seeds' scores, their mean with CI, and every trial's status."""
+    """One task x column: the used seeds' scores, their mean with CI, and every run's status."""
 
     env: str
     column: Column
@@ -97,7 +97,7 @@ class Cell:
     steps: tuple[int, ...]  # the evaluation step each score was taken at
     estimate: Estimate | None  # None when no seed is used
     expected_seeds: int
-    status_counts: dict[str, int]  # every TRIAL_STATUSES key; sums to expected_seeds
+    status_counts: dict[str, int]  # every RUN_STATUSES key; sums to expected_seeds
     missing_seeds: tuple[int, ...]  # expected seeds without any run
 
 
@@ -142,7 +142,7 @@ class ResultTable:
 
     @property
     def status_totals(self) -> dict[str, int]:
-        totals = Counter({status: 0 for status in TRIAL_STATUSES})
+        totals = Counter({status: 0 for status in RUN_STATUSES})
         for cell in self.cells.values():
             totals.update(cell.status_counts)
         return dict(totals)
@@ -184,7 +184,7 @@ class SensitivityCurve:
     points: tuple[SensitivityPoint, ...]  # in increasing axis value
 
 
-def column_of(run: TrialRun) -> Column:
+def column_of(run: RunRecord) -> Column:
     return Column(run.method, run.variant)
 
 
@@ -193,7 +193,7 @@ def natural_sort_key(text: str) -> tuple:
     return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", text))
 
 
-def eval_scores(run: TrialRun) -> tuple[tuple[int, float], ...]:
+def eval_scores(run: RunRecord) -> tuple[tuple[int, float], ...]:
     """(step, success over the five tasks) at every evaluation of a FINISHED run.
 
     Raises HiqcError when a task metric is missing from the run, or missing at a step where the
@@ -202,24 +202,24 @@ def eval_scores(run: TrialRun) -> tuple[tuple[int, float], ...]:
     histories = {key: dict(run.histories.get(key, ())) for key in EVAL_TASK_METRICS}
     never_logged = [key for key, history in histories.items() if not history]
     if never_logged:
-        fail(f"run {run.run_name} ({run.run_id}) is FINISHED but has no {', '.join(never_logged)}")
+        fail(f"run {run.name} ({run.run_id}) is FINISHED but has no {', '.join(never_logged)}")
     all_steps = set().union(*histories.values())
     for key, history in histories.items():
         lacking = sorted(all_steps - set(history))
         if lacking:
             fail(
-                f"run {run.run_name} ({run.run_id}) has no {key} at step {lacking[0]}, "
+                f"run {run.name} ({run.run_id}) has no {key} at step {lacking[0]}, "
                 f"where the other task metrics are logged"
             )
         bad = [value for value in history.values() if not 0.0 <= value <= 1.0]
         if bad:
-            fail(f"run {run.run_name} ({run.run_id}) has {key} = {bad[0]}, outside [0, 1]")
+            fail(f"run {run.name} ({run.run_id}) has {key} = {bad[0]}, outside [0, 1]")
     return tuple(
         (step, float(np.mean([histories[key][step] for key in EVAL_TASK_METRICS]))) for step in sorted(all_steps)
     )
 
 
-def last_logged_step(run: TrialRun) -> int:
+def last_logged_step(run: RunRecord) -> int:
     """The last step the run logged anything the dashboards read (evaluations and progress)."""
     return max(
         history[-1][0]
@@ -228,7 +228,7 @@ def last_logged_step(run: TrialRun) -> int:
     )
 
 
-def select_score(run: TrialRun, step: StepSelection) -> tuple[int, float] | str:
+def select_score(run: RunRecord, step: StepSelection) -> tuple[int, float] | str:
     """(step, score) of a FINISHED run under the step selection, or why it has none."""
     scores = eval_scores(run)
     if step == "final":
@@ -252,15 +252,15 @@ def build_table(
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
 ) -> ResultTable:
     """Aggregate the sweep into the paper's table. Raises HiqcError if no run has a usable score."""
-    runs_by_cell: dict[tuple[str, Column], dict[int, TrialRun]] = defaultdict(dict)
+    runs_by_cell: dict[tuple[str, Column], dict[int, RunRecord]] = defaultdict(dict)
     for run in sweep.runs:
         runs_by_cell[(run.env, column_of(run))][run.seed] = run
 
-    expected = _expected_trials(sweep.runs)
+    expected = _expected_runs(sweep.runs)
     cells: dict[tuple[str, Column], Cell] = {}
     issues: list[RunIssue] = []
     for (env, column), seeds in expected.items():
-        counts = {status: 0 for status in TRIAL_STATUSES}
+        counts = {status: 0 for status in RUN_STATUSES}
         used: list[tuple[int, int, float]] = []  # (seed, step, score)
         missing: list[int] = []
         for seed in sorted(seeds):
@@ -269,7 +269,7 @@ def build_table(
                 counts[MISSING] += 1
                 missing.append(seed)
                 continue
-            status, detail, selected = _trial_status(run, step)
+            status, detail, selected = _run_status(run, step)
             counts[status] += 1
             if selected is None:
                 issues.append(RunIssue(run, status, detail))
@@ -290,7 +290,7 @@ def build_table(
 
     if not any(cell.scores for cell in cells.values()):
         totals = sum((Counter(cell.status_counts) for cell in cells.values()), Counter())
-        summary = ", ".join(f"{totals[status]} {status}" for status in TRIAL_STATUSES if totals[status])
+        summary = ", ".join(f"{totals[status]} {status}" for status in RUN_STATUSES if totals[status])
         fail(f"no FINISHED run of experiment {sweep.experiment_name!r} has an evaluation at step {step} ({summary})")
 
     return _assemble_table(
@@ -298,7 +298,7 @@ def build_table(
         step,
         n_resamples,
         bootstrap_seed,
-        tuple(sorted(issues, key=lambda issue: (issue.status, issue.run.run_name))),
+        tuple(sorted(issues, key=lambda issue: (issue.status, issue.run.name))),
     )
 
 
@@ -352,9 +352,9 @@ def sensitivity_curves(
     )
 
 
-def _trial_status(run: TrialRun, step: StepSelection) -> tuple[str, str, tuple[int, float] | None]:
+def _run_status(run: RunRecord, step: StepSelection) -> tuple[str, str, tuple[int, float] | None]:
     if run.status != "FINISHED":
-        status = _MLFLOW_STATUS_TO_TRIAL_STATUS.get(run.status, FAILED)
+        status = _MLFLOW_STATUS_TO_RUN_STATUS.get(run.status, FAILED)
         detail = run.failure if status == FAILED and run.failure else f"MLflow status {run.status}"
         return status, detail, None
     selected = select_score(run, step)
@@ -363,7 +363,7 @@ def _trial_status(run: TrialRun, step: StepSelection) -> tuple[str, str, tuple[i
     return USED, "", selected
 
 
-def _expected_trials(runs: Iterable[TrialRun]) -> dict[tuple[str, Column], set[int]]:
+def _expected_runs(runs: Iterable[RunRecord]) -> dict[tuple[str, Column], set[int]]:
     runs = list(runs)
     default_runs = [run for run in runs if run.variant == DEFAULT_VARIANT]
     default_envs = {run.env for run in default_runs}

@@ -68,7 +68,7 @@ def run_report(args: argparse.Namespace) -> int:
     from dashboards.report import generate_report
     from dashboards.tables import status_text
 
-    experiment, tracking_uri, sweep = find_sweep(args)
+    experiment, tracking_uri, sweep = runs_source(args)
     out_dir = args.out or Path("reports") / _safe_name(args.name or experiment)
     report = generate_report(
         experiment, out_dir, tracking_uri=tracking_uri, step=args.step, sweep=sweep, against_paper=args.against == PAPER
@@ -87,17 +87,17 @@ def run_report(args: argparse.Namespace) -> int:
 def run_compare(args: argparse.Namespace) -> int:
     from dashboards.aggregate import Column, build_table
     from dashboards.compare import compare_columns, format_comparison
-    from dashboards.fetch import load_sweep
+    from dashboards.fetch import load_runs
 
     methods = [name.strip() for name in args.methods.split(",")]
     if len(methods) != 2 or not all(methods) or methods[0] == methods[1]:
         fail(f"--methods takes two different method names separated by a comma, got {args.methods!r}")
-    table = build_table(load_sweep(*find_sweep(args)), args.step)
+    table = build_table(load_runs(*runs_source(args)), args.step)
     print(format_comparison(compare_columns(table, Column(methods[0]), Column(methods[1]))))
     return 0
 
 
-def find_sweep(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
+def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
     """(experiment, tracking URI, sweep filter) of the command: the sweep NAME's, from its record under
     --storage (its embedded server while it runs, else its SQLite file), or --experiment's."""
     if args.name is None:
@@ -107,10 +107,9 @@ def find_sweep(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
                 "tracked elsewhere"
             )
         return args.experiment, args.tracking_uri, args.sweep
-    from orchestration.driver import load_sweep as load_sweep_record
-    from orchestration.driver import status_store_uri
+    from orchestration.driver import find_sweep, status_store_uri
 
-    record = load_sweep_record(args.name, Path(args.storage))
+    record = find_sweep(args.name, Path(args.storage))
     uri = status_store_uri(record, args.tracking_uri)
     if uri is None:
         fail(f"sweep {args.name!r} has recorded no run yet (nothing in {record.directory})")

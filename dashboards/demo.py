@@ -9,7 +9,7 @@ The final success of each method on each task is drawn around the paper's main t
 (dashboards/paper_main_results.csv), per seed and per evaluation task, in steps of 1/50 (50 episodes
 per task). Learning curves approach it exponentially. The sweep also has HiQC with a Gaussian policy on every task (the
 policy ablation), chunk-size and subgoal-steps grids on scene-play (the sensitivity study), one run still
-running, one failed run and one trial without a run.
+running, one failed run and one run missing (never started).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class DemoSweep:
     policy_ablation: bool = True
     sensitivity: bool = True
     rng_seed: int = 0
-    # (method, env, seed) of the trials that are left running, failed, or never started.
+    # (method, env, seed) of the runs that are left running, failed, or never started.
     running: tuple[tuple[str, str, int], ...] = (("crl", "humanoidmaze-giant-navigate-v0", 3),)
     failed: tuple[tuple[str, str, int], ...] = (("gciql", "cube-triple-play-v0", 2),)
     missing: tuple[tuple[str, str, int], ...] = (("qc", "puzzle-4x6-play-v0", 3),)
@@ -100,17 +100,17 @@ def write_demo_sweep(tracking_uri: str, demo: DemoSweep = DemoSweep(), artifact_
     for method in demo.methods:
         for env in demo.envs:
             for seed in demo.seeds:
-                trial = (method, env, seed)
-                if trial in demo.missing:
+                identity = (method, env, seed)
+                if identity in demo.missing:
                     continue
-                status = "RUNNING" if trial in demo.running else "FAILED" if trial in demo.failed else "FINISHED"
-                _write_trial(
+                status = "RUNNING" if identity in demo.running else "FAILED" if identity in demo.failed else "FINISHED"
+                _write_run(
                     client, experiment_id, demo, spec, rng, method, env, seed, {}, status, _paper_success(method, env)
                 )
     if demo.policy_ablation and "hiqc" in demo.methods:
         for env in demo.envs:
             for seed in demo.seeds:
-                _write_trial(
+                _write_run(
                     client,
                     experiment_id,
                     demo,
@@ -127,7 +127,7 @@ def write_demo_sweep(tracking_uri: str, demo: DemoSweep = DemoSweep(), artifact_
         for key, profile in (("chunk_size", CHUNK_SIZE_PROFILE), ("subgoal_steps", SUBGOAL_STEPS_PROFILE)):
             for value, factor in profile.items():
                 for seed in demo.seeds:
-                    _write_trial(
+                    _write_run(
                         client,
                         experiment_id,
                         demo,
@@ -149,7 +149,7 @@ def _paper_success(method: str, env: str) -> float:
     return 0.3 if cell is None else cell.value
 
 
-def _write_trial(
+def _write_run(
     client,
     experiment_id: str,
     demo: DemoSweep,

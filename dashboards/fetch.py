@@ -1,6 +1,6 @@
 """Read one sweep's runs from MLflow, exactly as docs/tracking.md says the sweep layer writes them.
 
-Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_sweep`, so
+Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_runs`, so
 this is the only module that talks to MLflow. Runs are read with paged `search_runs`; metric histories
 are read only for FINISHED runs (the only ones that enter a table) and only for the metrics the
 dashboards use: the five per-task evaluation metrics and the training-progress metric that tells
@@ -50,11 +50,11 @@ History = tuple[tuple[int, float], ...]
 
 
 @dataclass(frozen=True)
-class TrialRun:
-    """One MLflow run, i.e. one trial (method, env, seed, overrides) of a sweep."""
+class RunRecord:
+    """The dashboards' record of one run (method, env, seed, overrides) of a sweep: one MLflow run."""
 
     run_id: str
-    run_name: str
+    name: str
     status: str  # MLflow's: RUNNING, SCHEDULED, FINISHED, FAILED, KILLED
     sweep: str
     method: str
@@ -78,17 +78,17 @@ class SweepRuns:
     experiment_id: str
     tracking_uri: str
     sweep_filter: str | None
-    runs: tuple[TrialRun, ...]
+    runs: tuple[RunRecord, ...]
     untagged_run_ids: tuple[str, ...]  # runs without the hiqc.method/env/seed tags: counted, not used
     specs: dict[str, str]  # sweep name -> its spec.yaml, as logged by one of its runs
     spec_problems: dict[str, str] = field(default_factory=dict)  # sweep name -> why its spec could not be read
 
 
-def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
+def load_runs(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
     """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given).
 
     Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
-    has no runs, or two runs claim the same trial.
+    has no runs, or two runs claim the same method, env, seed and variant.
     """
     uri = tracking_uri or _default_tracking_uri()
     _check_reachable(uri)
@@ -102,13 +102,13 @@ def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | No
         if found is None:
             fail(f"no MLflow experiment named {experiment!r} at {uri}")
         raw_runs = list(_search_all_runs(client, found.experiment_id, sweep))
-        trials, untagged = _parse_runs(raw_runs)
-        if not trials:
+        records, untagged = _parse_runs(raw_runs)
+        if not records:
             where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
             fail(f"no hiqc runs in {where} at {uri}")
-        _check_one_run_per_trial(trials)
-        trials = _with_histories(client, trials)
-        specs, spec_problems = _load_specs(client, trials, uri)
+        _check_one_run_each(records)
+        records = _with_histories(client, records)
+        specs, spec_problems = _load_specs(client, records, uri)
     except (MlflowException, SQLAlchemyError) as err:
         fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
     return SweepRuns(
@@ -116,7 +116,7 @@ def load_sweep(experiment: str, tracking_uri: str | None = None, sweep: str | No
         experiment_id=found.experiment_id,
         tracking_uri=uri,
         sweep_filter=sweep,
-        runs=tuple(trials),
+        runs=tuple(records),
         untagged_run_ids=tuple(untagged),
         specs=specs,
         spec_problems=spec_problems,
@@ -185,8 +185,8 @@ def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:
             return
 
 
-def _parse_runs(raw_runs: list) -> tuple[list[TrialRun], list[str]]:
-    trials, untagged = [], []
+def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
+    records, untagged = [], []
     for run in raw_runs:
         tags = run.data.tags
         if not all(key in tags for key in IDENTITY_TAGS):
@@ -196,10 +196,10 @@ def _parse_runs(raw_runs: list) -> tuple[list[TrialRun], list[str]]:
             seed = int(tags[SEED_TAG])
         except ValueError:
             fail(f"run {run.info.run_id} has a non-integer {SEED_TAG} tag {tags[SEED_TAG]!r}")
-        trials.append(
-            TrialRun(
+        records.append(
+            RunRecord(
                 run_id=run.info.run_id,
-                run_name=run.info.run_name or run.info.run_id,
+                name=run.info.run_name or run.info.run_id,
                 status=run.info.status,
                 sweep=tags.get(SWEEP_TAG, ""),
                 method=tags[METHOD_TAG],
@@ -213,7 +213,7 @@ def _parse_runs(raw_runs: list) -> tuple[list[TrialRun], list[str]]:
                 logged_metrics=frozenset(run.data.metrics),
             )
         )
-    return trials, untagged
+    return records, untagged
 
 
 def _parse_versions(raw: str | None) -> dict[str, str]:
@@ -226,43 +226,44 @@ def _parse_versions(raw: str | None) -> dict[str, str]:
     return {str(name): str(version) for name, version in sorted(versions.items())}
 
 
-def _check_one_run_per_trial(trials: list[TrialRun]) -> None:
-    seen: dict[tuple, TrialRun] = {}
-    for trial in trials:
-        key = (trial.method, trial.env, trial.seed, trial.variant)
+def _check_one_run_each(records: list[RunRecord]) -> None:
+    seen: dict[tuple, RunRecord] = {}
+    for record in records:
+        key = (record.method, record.env, record.seed, record.variant)
         if key in seen:
             other = seen[key]
             fail(
-                f"runs {other.run_id} (sweep {other.sweep!r}) and {trial.run_id} (sweep {trial.sweep!r}) "
-                f"are both {trial.run_name}; one run per trial is expected (pick one sweep with --sweep)"
+                f"runs {other.run_id} (sweep {other.sweep!r}) and {record.run_id} (sweep {record.sweep!r}) "
+                f"are both {record.name}; one run per method, env, seed and variant is expected (pick one sweep with "
+                f"--sweep)"
             )
-        seen[key] = trial
+        seen[key] = record
 
 
-def _with_histories(client, trials: list[TrialRun]) -> list[TrialRun]:
+def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
     wanted = [
-        (trial, key)
-        for trial in trials
-        if trial.status == "FINISHED"
+        (record, key)
+        for record in records
+        if record.status == "FINISHED"
         for key in (*EVAL_TASK_METRICS, PROGRESS_METRIC)
-        if key in trial.logged_metrics
+        if key in record.logged_metrics
     ]
 
-    def fetch(item: tuple[TrialRun, str]) -> History:
-        trial, key = item
-        points = client.get_metric_history(trial.run_id, key)
+    def fetch(item: tuple[RunRecord, str]) -> History:
+        record, key = item
+        points = client.get_metric_history(record.run_id, key)
         return tuple(sorted((int(point.step), float(point.value)) for point in points))
 
     with ThreadPoolExecutor(max_workers=HISTORY_FETCH_THREADS) as pool:
         fetched = list(pool.map(fetch, wanted))
     histories: dict[str, dict[str, History]] = {}
-    for (trial, key), history in zip(wanted, fetched):
-        histories.setdefault(trial.run_id, {})[key] = history
-    return [replace(trial, histories=histories.get(trial.run_id, {})) for trial in trials]
+    for (record, key), history in zip(wanted, fetched):
+        histories.setdefault(record.run_id, {})[key] = history
+    return [replace(record, histories=histories.get(record.run_id, {})) for record in records]
 
 
-def _load_specs(client, trials: list[TrialRun], uri: str) -> tuple[dict[str, str], dict[str, str]]:
-    """One spec per sweep (every trial of a sweep logs the same spec.yaml), and why any could not be read.
+def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, str], dict[str, str]]:
+    """One spec per sweep (every run of a sweep logs the same spec.yaml), and why any could not be read.
 
     A missing spec does not stop the report: it is provenance, shown as missing. With a server that
     proxies artifacts (`mlflow-artifacts:` URIs), the spec is read through that server, or, when the
@@ -271,20 +272,20 @@ def _load_specs(client, trials: list[TrialRun], uri: str) -> tuple[dict[str, str
     """
     from mlflow.exceptions import MlflowException
 
-    first_run_of_sweep: dict[str, TrialRun] = {}
-    for trial in trials:
-        first_run_of_sweep.setdefault(trial.sweep, trial)
+    first_run_of_sweep: dict[str, RunRecord] = {}
+    for record in records:
+        first_run_of_sweep.setdefault(record.sweep, record)
     specs, problems = {}, {}
     with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, _artifact_progress_bar_off():
-        for sweep_name, trial in sorted(first_run_of_sweep.items()):
+        for sweep_name, record in sorted(first_run_of_sweep.items()):
             try:
-                local = _served_artifact(client, trial.run_id, uri, SPEC_ARTIFACT) or client.download_artifacts(
-                    trial.run_id, SPEC_ARTIFACT, tmp
+                local = _served_artifact(client, record.run_id, uri, SPEC_ARTIFACT) or client.download_artifacts(
+                    record.run_id, SPEC_ARTIFACT, tmp
                 )
                 specs[sweep_name] = Path(local).read_text(encoding="utf-8")
             except (MlflowException, OSError) as err:
                 problems[sweep_name] = (
-                    f"{SPEC_ARTIFACT} of run {trial.run_id} could not be read: {_first_sentence(str(err))}"
+                    f"{SPEC_ARTIFACT} of run {record.run_id} could not be read: {_first_sentence(str(err))}"
                 )
     return specs, problems
 

@@ -4,7 +4,7 @@ Output directory layout::
 
     table.md  table.csv  table.tex   the paper's table (see dashboards.tables); with `--against paper`,
                                      table.md also holds the comparison with the paper (dashboards.paper)
-    cells.csv                        every cell as raw numbers, with seeds and trial statuses
+    cells.csv                        every cell as raw numbers, with seeds and run statuses
     plots/<name>.png, plots/<name>.svg
     report.html                      the table, the figures (embedded), the runs and the provenance
 
@@ -29,7 +29,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 from dashboards.aggregate import (
-    TRIAL_STATUSES,
+    RUN_STATUSES,
     USED,
     ResultTable,
     StepSelection,
@@ -38,7 +38,7 @@ from dashboards.aggregate import (
     sensitivity_curves,
 )
 from dashboards.bootstrap import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
-from dashboards.fetch import SweepRuns, load_sweep
+from dashboards.fetch import SweepRuns, load_runs
 from dashboards.names import axis_name, env_name
 from dashboards.paper import PaperComparison, compare_with_paper
 from dashboards.paper import to_html as paper_html
@@ -94,7 +94,7 @@ def generate_report(
     against_paper: bool = False,
 ) -> Report:
     """Read the sweep from MLflow and write the report into `out_dir`. Raises HiqcError on bad input."""
-    runs = load_sweep(experiment, tracking_uri, sweep)
+    runs = load_runs(experiment, tracking_uri, sweep)
     return write_report(runs, out_dir, step, n_resamples, bootstrap_seed, against_paper)
 
 
@@ -346,7 +346,7 @@ def _figures_html(figures: list[tuple[str, str, str]], plots_dir: Path, table: R
 
 
 def _runs_html(sweep: SweepRuns, table: ResultTable) -> str:
-    header = ["Method", *TRIAL_STATUSES, "Seeds used"]
+    header = ["Method", *RUN_STATUSES, "Seeds used"]
     rows = []
     for column in table.columns:
         counts, seeds = Counter(), set()
@@ -358,19 +358,19 @@ def _runs_html(sweep: SweepRuns, table: ResultTable) -> str:
         rows.append(
             [
                 html.escape(column.label),
-                *(str(counts[status]) for status in TRIAL_STATUSES),
+                *(str(counts[status]) for status in RUN_STATUSES),
                 " ".join(map(str, sorted(seeds))),
             ]
         )
     parts = [
-        f'<p class="status">{html.escape(status_text(table))} Only "{USED}" trials enter the means; '
+        f'<p class="status">{html.escape(status_text(table))} Only "{USED}" runs enter the means; '
         f"missing means no MLflow run exists for an expected (task, seed).</p>",
         _simple_table(header, rows),
     ]
     if table.issues:
         issue_rows = [
             [
-                html.escape(issue.run.run_name),
+                html.escape(issue.run.name),
                 html.escape(issue.status),
                 _code(issue.run.run_id),
                 html.escape(issue.detail),
@@ -386,7 +386,7 @@ def _runs_html(sweep: SweepRuns, table: ResultTable) -> str:
         if (cell := table.cell(env, column)) is not None and cell.missing_seeds
     ]
     if missing:
-        parts.append("<h3>Missing trials (no MLflow run)</h3>")
+        parts.append("<h3>Missing runs (no MLflow run)</h3>")
         parts.append(_simple_table(["Method", "Task", "Seeds"], missing))
     if sweep.untagged_run_ids:
         parts.append(

@@ -5,7 +5,7 @@ brackets, `87 [81,92]`. The best cell of each task row (and of the Overall row) 
 that ties with it at the shown precision too. A cell with fewer used seeds than expected says how many
 it has, `87 [81,92] (n=3)`; a cell with none shows an em dash. The caption states the step selection,
 the CI method, the number of resamples and the seed counts; the footer accounts for every expected
-trial: used in a mean, running, failed, killed, without an evaluation at the selected step, or missing.
+run: used in a mean, running, failed, killed, without an evaluation at the selected step, or missing.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import html
 import io
 import math
 
-from dashboards.aggregate import TRIAL_STATUSES, USED, Cell, Column, ResultTable
+from dashboards.aggregate import RUN_STATUSES, USED, Cell, Column, ResultTable
 from dashboards.bootstrap import CONFIDENCE_LEVEL, Estimate
 from dashboards.names import env_name
 
@@ -100,10 +100,10 @@ def seed_count_text(table: ResultTable) -> str:
 
 
 def status_text(table: ResultTable) -> str:
-    """One line accounting for every expected trial of the table."""
+    """One line accounting for every expected run of the table."""
     totals = table.status_totals
-    parts = [f"{totals[status]} {status}" for status in TRIAL_STATUSES if status == USED or totals[status]]
-    return f"Trials: {sum(totals.values())} expected; " + ", ".join(parts) + "."
+    parts = [f"{totals[status]} {status}" for status in RUN_STATUSES if status == USED or totals[status]]
+    return f"Runs: {sum(totals.values())} expected; " + ", ".join(parts) + "."
 
 
 def grid(table: ResultTable) -> list[list[str]]:
@@ -151,7 +151,7 @@ def cells_csv(table: ResultTable) -> str:
             "scores",
             "steps",
             "expected_seeds",
-            *TRIAL_STATUSES,
+            *RUN_STATUSES,
         ]
     )
     for env in table.envs:
@@ -171,7 +171,7 @@ def cells_csv(table: ResultTable) -> str:
                     " ".join(map(repr, cell.scores)),
                     " ".join(map(str, cell.steps)),
                     cell.expected_seeds,
-                    *(cell.status_counts[status] for status in TRIAL_STATUSES),
+                    *(cell.status_counts[status] for status in RUN_STATUSES),
                 ]
             )
     for column in table.columns:
@@ -190,7 +190,7 @@ def cells_csv(table: ResultTable) -> str:
                     "",
                     "",
                     "",
-                    *("" for _ in TRIAL_STATUSES),
+                    *("" for _ in RUN_STATUSES),
                 ]
             )
     return buffer.getvalue()

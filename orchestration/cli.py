@@ -45,11 +45,11 @@ def cmd_run(args) -> int:
 
 def cmd_continue(args) -> int:
     from orchestration import cluster
-    from orchestration.driver import load_sweep, run_sweep
+    from orchestration.driver import find_sweep, run_sweep
 
     tracking_uri = checked_tracking_uri(args.tracking_uri)
     address = cluster.check_ray_address(args.address, "--address") if args.address else None
-    return run_sweep(load_sweep(args.name, checked_storage(args.storage)), args.mode, address, tracking_uri)
+    return run_sweep(find_sweep(args.name, checked_storage(args.storage)), args.mode, address, tracking_uri)
 
 
 def cmd_submit(args) -> int:
@@ -63,9 +63,9 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from orchestration.driver import load_sweep, show_status
+    from orchestration.driver import find_sweep, show_status
 
-    return show_status(load_sweep(args.name, checked_storage(args.storage)), checked_tracking_uri(args.tracking_uri))
+    return show_status(find_sweep(args.name, checked_storage(args.storage)), checked_tracking_uri(args.tracking_uri))
 
 
 def add_subcommands(subparsers) -> None:
@@ -96,7 +96,7 @@ def add_subcommands(subparsers) -> None:
             help="an existing Ray cluster HOST:6379 (default: $RAY_ADDRESS, else a local Ray started for the sweep)",
         )
 
-    validate = commands.add_parser("validate", help="check a spec and list its trials, starting nothing")
+    validate = commands.add_parser("validate", help="check a spec and list its trials and runs, starting nothing")
     validate.add_argument("spec")
     validate.set_defaults(func=cmd_validate)
 
@@ -118,7 +118,7 @@ def add_subcommands(subparsers) -> None:
     tracking_option(submit)
     submit.set_defaults(func=cmd_submit)
 
-    status = commands.add_parser("status", help="show a sweep's trials by state (and its job, if submitted)")
+    status = commands.add_parser("status", help="show a sweep's runs by state (and its job, if submitted)")
     status.add_argument("name")
     storage_option(status)
     tracking_option(status)

@@ -51,7 +51,7 @@ from orchestration.tracking import (
     sweep_runs,
     without_credentials,
 )
-from orchestration.trainable import TrialNames, TrialRuntime, run_trial
+from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
 
 TUNE_DIR = "tune"
 MLFLOW_DIR = "mlflow"
@@ -62,7 +62,7 @@ LOCK_FILE = "driver.lock"
 CHECKPOINTS_KEPT = 2
 GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
 
-# How a run's MLflow status and failure tag read as a trial state, in the order states are listed.
+# How a run's MLflow status and failure tag read as its state, in the order states are listed.
 STATES = ("finished", "running", "pending", "failed", "diverged", "killed", "interrupted")
 # Shown in the summary even at zero.
 ALWAYS_COUNTED = ("finished", "running", "pending", "failed")
@@ -70,7 +70,7 @@ ALWAYS_COUNTED = ("finished", "running", "pending", "failed")
 INTERRUPTED = "interrupted"
 
 
-def load_sweep(name: str, storage: str) -> Sweep:
+def find_sweep(name: str, storage: str) -> Sweep:
     """The sweep `name` found again under `storage` (a directory or an object-store URI), from the spec
     saved when it first ran."""
     root = storage_root(storage)
@@ -141,7 +141,7 @@ def check_storage(sweep: Sweep, tracking_uri: str | None) -> None:
 
 @contextlib.contextmanager
 def tracking_server(sweep: Sweep, uri: str | None) -> Iterator[tuple[str, cluster.MlflowServer | None]]:
-    """The URI trials log to: `uri`, or an embedded server over the sweep's SQLite file, started here and
+    """The URI the trials log to: `uri`, or an embedded server over the sweep's SQLite file, started here and
     stopped on leaving. Started before Ray connects and waited for after, so the two start together."""
     if uri:
         yield uri, None
@@ -178,10 +178,10 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
             resume_errored=mode == "rerun-failed",
             storage_filesystem=filesystem,
         )
-    names = TrialNames(sweep.groups)
+    names = TrialNames(sweep.trials)
     return tune.Tuner(
         trainable,
-        param_space={"group_key": tune.grid_search([group.key for group in sweep.groups])},
+        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in sweep.trials])},
         tune_config=tune.TuneConfig(
             max_concurrent_trials=sweep.spec.max_concurrent_trials,
             reuse_actors=False,
@@ -291,7 +291,7 @@ def run_sweep(
     verbose: bool = False,
 ) -> int:
     """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep;
-    `verbose` shows Ray's tables instead of the one-line event log. Returns 0 when every trial finished,
+    `verbose` shows Ray's tables instead of the one-line event log. Returns 0 when every run finished,
     1 otherwise."""
     check_storage(sweep, tracking_uri)
     check_mode(sweep, mode)
@@ -325,7 +325,7 @@ def drive(
     sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None, verbose: bool
 ) -> int:
     print(
-        f"sweep {sweep.name}: {counted(len(sweep.groups), 'trial')} ({counted(len(sweep.trials), 'run')}) "
+        f"sweep {sweep.name}: {counted(len(sweep.trials), 'trial')} ({counted(len(sweep.runs), 'run')}) "
         f"in {sweep.directory}",
         flush=True,
     )
@@ -359,7 +359,7 @@ def drive(
         experiment_id = experiment_id_for(client, sweep.experiment)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(
-            groups={group.key: group for group in sweep.groups},
+            trials={trial.key: trial for trial in sweep.trials},
             tracking_uri=trial_uri,
             experiment_id=experiment_id,
             spec_text=sweep.text,
@@ -378,16 +378,16 @@ def drive(
             )
             with stand_ins:
                 results = make_tuner(sweep, runtime, mode, verbose).fit()
-            # A trial that errored for good fails the runs of all its seeds.
+            # A trial that errored for good fails all its runs.
             errors = {
-                trial.key: error_reason(result.error)
+                run.key: error_reason(result.error)
                 for result in results
                 if result.error
-                for trial in runtime.groups[result.config["group_key"]].trials
+                for run in runtime.trials[result.config[TRIAL_KEY]].runs
             }
         finally:
             settle_runs(client, experiment_id, sweep.name, errors)
-        states = trial_states(sweep, client, experiment_id)
+        states = run_states(sweep, client, experiment_id)
     print_states(sweep, states)
     if server:
         print(
@@ -398,7 +398,7 @@ def drive(
         print(f"browse the results: {cluster.experiment_page(redact_uri(trial_uri), experiment_id)}")
     if any(state != "finished" for state, _ in states.values()):
         print(
-            f"not every trial finished: `hiqc sweep status {sweep.name} --storage {sweep.directory.parent}`; "
+            f"not every run finished: `hiqc sweep status {sweep.name} --storage {sweep.directory.parent}`; "
             f"continue with `hiqc sweep resume` or `hiqc sweep rerun-failed`"
         )
         return 1
@@ -412,10 +412,10 @@ def error_reason(error: BaseException) -> str:
     return (exception_lines or lines or [type(error).__name__])[-1]
 
 
-def trial_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, tuple[str, object]]:
-    """Each seed's trial state and MLflow run (None before it started), by trial key."""
-    runs = sweep_runs(client, experiment_id, sweep.name) if experiment_id else {}
-    return {trial.key: (run_state(runs.get(trial.key)), runs.get(trial.key)) for trial in sweep.trials}
+def run_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, tuple[str, object]]:
+    """Each run's state and MLflow run (None before it started), by run key."""
+    found = sweep_runs(client, experiment_id, sweep.name) if experiment_id else {}
+    return {run.key: (run_state(found.get(run.key)), found.get(run.key)) for run in sweep.runs}
 
 
 def run_state(run) -> str:
@@ -431,9 +431,9 @@ def print_states(sweep: Sweep, states: dict[str, tuple[str, object]], client=Non
     running runs' progress and the sweep's projected finish."""
     now = time.time()
     progress = {
-        trial.key: run_progress(client, states[trial.key][1], trial.config["steps"])
-        for trial in sweep.trials
-        if client and states[trial.key][0] == "running"
+        run.key: run_progress(client, states[run.key][1], run.config["steps"])
+        for run in sweep.runs
+        if client and states[run.key][0] == "running"
     }
     counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
     summary = ", ".join(f"{count} {state}" for state, count in counts.items() if count or state in ALWAYS_COUNTED)
@@ -441,16 +441,16 @@ def print_states(sweep: Sweep, states: dict[str, tuple[str, object]], client=Non
         finish = projected_finish(
             [
                 max(
-                    (eta for trial in group.trials if (eta := eta_of(progress.get(trial.key), now)) is not None),
+                    (eta for run in trial.runs if (eta := eta_of(progress.get(run.key), now)) is not None),
                     default=None,
                 )
-                for group in sweep.groups
-                if any(trial.key in progress for trial in group.trials)
+                for trial in sweep.trials
+                if any(run.key in progress for run in trial.runs)
             ],
             [
-                group.trials[0].config["steps"]
-                for group in sweep.groups
-                if all(states[trial.key][0] == "pending" for trial in group.trials)
+                trial.runs[0].config["steps"]
+                for trial in sweep.trials
+                if all(states[run.key][0] == "pending" for run in trial.runs)
             ],
             sweep.spec.max_concurrent_trials,
             [p.wall_rate for p in progress.values() if p and p.wall_rate],
@@ -461,21 +461,21 @@ def print_states(sweep: Sweep, states: dict[str, tuple[str, object]], client=Non
             else f"; projected finish {clock_text(finish)} (in {duration_text(finish)})"
         )
     print(f"sweep {sweep.name}: {summary}")
-    width = max(len(trial.run_name) for trial in sweep.trials)
+    width = max(len(run.name) for run in sweep.runs)
     state_width = max(len("state"), *(len(state_label(state)) for state, _ in states.values()))
     print(
         f"  {'state':<{state_width}} {'run':<{width}} {'key':<16} {'step':>15} {'steps/s':>7} {'ETA':>6} "
         f"{'success':>7} {'retries':>7}  failure"
     )
-    for trial in sweep.trials:
-        state, run = states[trial.key]
+    for spec in sweep.runs:
+        state, run = states[spec.key]
         success = run.data.metrics.get(EVAL_OVERALL_METRIC) if run else None
         failure = run.data.tags.get(FAILURE_TAG, "") if run else ""
-        now_at = progress.get(trial.key)
+        now_at = progress.get(spec.key)
         step = f"{now_at.step}/{now_at.total}" if now_at else ""
         speed = f"{now_at.steps_per_second:.0f}" if now_at and now_at.steps_per_second else ""
         print(
-            f"  {state_label(state):<{state_width}} {trial.run_name:<{width}} {trial.key:<16} {step:>15} {speed:>7} "
+            f"  {state_label(state):<{state_width}} {spec.name:<{width}} {spec.key:<16} {step:>15} {speed:>7} "
             f"{duration_text(eta_of(now_at, now)):>6} {'' if success is None else f'{success:.3f}':>7} "
             f"{retries(run):>7}  {failure}"
         )
@@ -497,13 +497,13 @@ def print_trial_table(sweep: Sweep) -> None:
     """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials and
     the runs (seeds) each trains."""
     spec = sweep.spec
-    points = len(sweep.trials) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
-    sizes = {len(group.trials) for group in sweep.groups}
+    points = len(sweep.runs) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
+    sizes = {len(trial.runs) for trial in sweep.trials}
     per_trial = counted(max(sizes), "seed") if len(sizes) == 1 else f"up to {counted(max(sizes), 'seed')}"
     print(
-        f"sweep {sweep.name}: {counted(len(sweep.trials), 'run')} = {counted(len(spec.methods), 'method')} x "
+        f"sweep {sweep.name}: {counted(len(sweep.runs), 'run')} = {counted(len(spec.methods), 'method')} x "
         f"{counted(len(spec.environments), 'environment')} x {counted(points, 'grid point')} x "
-        f"{counted(len(spec.seeds), 'seed')}, in {counted(len(sweep.groups), 'trial')} of {per_trial}"
+        f"{counted(len(spec.seeds), 'seed')}, in {counted(len(sweep.trials), 'trial')} of {per_trial}"
     )
     print(f"directory: {sweep.directory}")
     if spec.mlflow.tracking_uri:
@@ -525,16 +525,16 @@ def print_trial_table(sweep: Sweep) -> None:
         f"{evaluation}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; "
         f"retried up to {spec.max_failures} times"
     )
-    width = max(len(trial.run_name) for trial in sweep.trials)
+    width = max(len(run.name) for run in sweep.runs)
     print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
-    for index, group in enumerate(sweep.groups):
-        for trial in group.trials:
-            overrides = json.dumps(trial.overrides, sort_keys=True)
-            print(f"  {index:>5}  {trial.key:<16}  {trial.run_name:<{width}}  {overrides}")
+    for index, trial in enumerate(sweep.trials):
+        for run in trial.runs:
+            overrides = json.dumps(run.overrides, sort_keys=True)
+            print(f"  {index:>5}  {run.key:<16}  {run.name:<{width}}  {overrides}")
 
 
 def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
-    """What `hiqc sweep status` shows: a submitted sweep's job, then every trial's state."""
+    """What `hiqc sweep status` shows: a submitted sweep's job, then every run's state."""
     from orchestration.job import describe_job
 
     job = read_json(sweep.directory / JOB_FILE)
@@ -556,7 +556,7 @@ def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
     else:
         client = None
         print("MLflow: nothing recorded yet")
-    states = trial_states(sweep, client, experiment_id)
+    states = run_states(sweep, client, experiment_id)
     if driver is False:
         states = {key: (INTERRUPTED if state == "running" else state, run) for key, (state, run) in states.items()}
     print_states(sweep, states, client if driver is not False else None)

@@ -57,11 +57,11 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
     write_json(sweep.directory / JOB_FILE, {"job_id": job_id, "address": address})
     print(job_id)
     print(
-        f"submitted sweep {sweep.name} ({counted(len(sweep.groups), 'trial')}, {counted(len(sweep.trials), 'run')}) "
+        f"submitted sweep {sweep.name} ({counted(len(sweep.trials), 'trial')}, {counted(len(sweep.runs), 'run')}) "
         f"to {address} as job {job_id}"
     )
     print(f"follow it: ray job logs --follow {job_id} --address {address}")
-    print(f"its trials: hiqc sweep status {sweep.name} --storage {sweep.directory.parent}")
+    print(f"its runs: hiqc sweep status {sweep.name} --storage {sweep.directory.parent}")
     return 0
 
 

@@ -1,16 +1,16 @@
-"""Sweep specs: the YAML schema, its validation, and its expansion into trials.
+"""Sweep specs: the YAML schema, its validation, and its expansion into trials and runs.
 
 A spec names methods, environments (OGBench dataset ids with where their data comes from), seeds,
-overrides (global, per method, per environment) and grid axes. Expanding it gives one `Trial` (one
-MLflow run) per (method, environment, grid point, seed), and groups the seeds of each (method,
-environment, grid point) into `TrialGroup`s of up to `seeds_per_trial`: one Ray Tune trial each,
-training its seeds together. Every trial's config is resolved through
+overrides (global, per method, per environment) and grid axes. Expanding it gives one `RunSpec` (one
+run: one MLflow run) per (method, environment, grid point, seed), and groups the seeds of each (method,
+environment, grid point) into `Trial`s of up to `seeds_per_trial`: one Ray Tune trial each, training
+its runs together. Every run's config is resolved through
 `hiqc.registry.resolve` here, so an unknown override key or a bad value fails before anything starts.
 Every problem is one `HiqcError` line naming the field path (`environments[1].episodes`) and what is
 allowed.
 
 Overrides are applied in this order, later ones winning: `training`, `overrides`,
-`method_overrides.<method>`, `environments[i].overrides`, then the trial's grid values.
+`method_overrides.<method>`, `environments[i].overrides`, then the run's grid values.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ RESERVED_KEYS = {
     "seed": "seeds",
     "dataset_dir": "environments[].source",
 }
-TRIAL_KEY_LENGTH = 16
+RUN_KEY_LENGTH = 16
 RAY_BUILTIN_RESOURCES = ("cpu", "gpu", "memory", "object_store_memory")
 
 
@@ -198,7 +198,7 @@ class SweepSpec(StrictModel):
     training: Training = Training()
     resources: Resources = Resources()
     max_concurrent_trials: PositiveInt | None = None
-    max_failures: NonNegativeInt = 2  # retries of a trial that errored (a diverged trial is not retried)
+    max_failures: NonNegativeInt = 2  # retries of a trial that errored (a run that diverged is not retried)
     mlflow: Tracking = Tracking()
     # A directory every node sees (local on one machine, or a shared filesystem), or s3://BUCKET/PREFIX.
     storage: str = Field(DEFAULT_STORAGE, min_length=1)
@@ -256,49 +256,52 @@ class SweepSpec(StrictModel):
 
 
 @dataclasses.dataclass(frozen=True)
-class Trial:
-    """One seed's training run of a sweep (one MLflow run): its identity, its resolved config and its
-    MLflow names. The same whatever `seeds_per_trial` is."""
+class RunSpec:
+    """One run of a sweep: one seed of a trial, tracked as one MLflow run. Its identity, its resolved
+    config and its MLflow names, the same whatever `seeds_per_trial` is."""
 
     sweep: str
     method: str
     env: str
     seed: int
     overrides: dict[str, Any]  # everything applied on top of the registry defaults (seed excluded)
-    axes: dict[str, Any]  # the grid values of this trial, a subset of `overrides`
+    axes: dict[str, Any]  # the grid values of this run, a subset of `overrides`
     config: dict[str, Any]  # fully resolved
     key: str
 
     @property
     def variant(self) -> str:
-        """A short label of what distinguishes this trial from its sweep's other trials of the same
+        """A short label of what distinguishes this run from its sweep's other runs of the same
         method, env and seed: its grid values (the sweep-wide overrides are the same for all)."""
         return variant_label({key: axis_value_label(value) for key, value in self.axes.items()})
 
     @property
-    def run_name(self) -> str:
+    def name(self) -> str:
+        """Its MLflow run name."""
         return run_name(self.method, self.env, [self.seed], self.variant)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrialGroup:
-    """The trials one Ray Tune trial trains together: seeds of one method, env and set of overrides,
-    which differ in nothing but their seed."""
+class Trial:
+    """One Ray Tune trial: the runs one process trains together, seeds of one method, env and set of
+    overrides, which differ in nothing but their seed."""
 
-    trials: tuple[Trial, ...]
+    runs: tuple[RunSpec, ...]
 
     @property
     def key(self) -> str:
-        """Its first trial's key: unique among the sweep's groups, since every trial is in one group."""
-        return self.trials[0].key
+        """The trial key: its first run's key, unique among the sweep's trials since every run is in one
+        trial."""
+        return self.runs[0].key
 
     @property
     def seeds(self) -> list[int]:
-        return [trial.seed for trial in self.trials]
+        return [run.seed for run in self.runs]
 
     @property
     def name(self) -> str:
-        first = self.trials[0]
+        """Its name in Tune (its seeds comma-separated in the run name)."""
+        first = self.runs[0]
         return run_name(first.method, first.env, self.seeds, first.variant)
 
 
@@ -307,18 +310,18 @@ class Sweep:
     """A validated spec with everything derived from it."""
 
     spec: SweepSpec
-    text: str  # the YAML as written, logged with every trial
+    text: str  # the YAML as written, logged with every run
     directory: Path | StoreLocation  # <storage>/<name>: an absolute directory, or an object-store prefix
-    groups: tuple[TrialGroup, ...]  # one Tune trial each
+    trials: tuple[Trial, ...]  # the Tune trials
 
     @property
     def name(self) -> str:
         return self.spec.name
 
     @property
-    def trials(self) -> tuple[Trial, ...]:
-        """Every seed's trial (MLflow run), group by group."""
-        return tuple(trial for group in self.groups for trial in group.trials)
+    def runs(self) -> tuple[RunSpec, ...]:
+        """Every run (one seed, one MLflow run), trial by trial."""
+        return tuple(run for trial in self.trials for run in trial.runs)
 
     @property
     def experiment(self) -> str:
@@ -329,7 +332,7 @@ class Sweep:
         return self.directory / "data"
 
     def dataset_dir(self, env: Environment) -> Path | StoreLocation | None:
-        """Where the trials read `env`'s files (None: each node's OGBench cache): generated and staged
+        """Where the runs read `env`'s files (None: each node's OGBench cache): generated and staged
         datasets in the sweep's storage."""
         if env.source == "generate":
             episodes, episode_steps = generation_size(env)
@@ -358,15 +361,15 @@ def generation_size(env: Environment) -> tuple[int, int]:
     return env.episodes or episodes, env.episode_steps or episode_steps
 
 
-def trial_key(sweep: str, method: str, env: str, seed: int, overrides: dict[str, Any]) -> str:
-    """A deterministic hash of a trial's identity: the same spec always gives the same keys, so a
-    retried or resumed trial finds its MLflow run again."""
+def run_key(sweep: str, method: str, env: str, seed: int, overrides: dict[str, Any]) -> str:
+    """A deterministic hash of a run's identity: the same spec always gives the same keys, so a
+    retried or resumed run finds its MLflow run again."""
     identity = json.dumps(
         {"sweep": sweep, "method": method, "env": env, "seed": seed, "overrides": overrides},
         sort_keys=True,
         separators=(",", ":"),
     )
-    return hashlib.sha256(identity.encode()).hexdigest()[:TRIAL_KEY_LENGTH]
+    return hashlib.sha256(identity.encode()).hexdigest()[:RUN_KEY_LENGTH]
 
 
 def load_spec(path: str | Path, storage: str | Path | None = None) -> Sweep:
@@ -383,7 +386,7 @@ def load_spec(path: str | Path, storage: str | Path | None = None) -> Sweep:
 
 
 def parse_spec(text: str, source: str, storage: str | Path | None = None) -> Sweep:
-    """Validate spec YAML `text` (`source` names it in messages) and expand it into trials."""
+    """Validate spec YAML `text` (`source` names it in messages) and expand it into trials and runs."""
     try:
         raw = yaml_safe.load(text)
     except yaml.YAMLError as err:
@@ -448,7 +451,7 @@ def allowed_fields(loc: tuple) -> list[str]:
 
 
 def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Sweep:
-    """Check methods, dataset ids and overrides against the registry, then list the trials."""
+    """Check methods, dataset ids and overrides against the registry, then list the trials and runs."""
     from hiqc.data import validate_dataset_id
     from hiqc.data.generate import can_generate
 
@@ -477,9 +480,9 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
                 fail(f"{path}.{key}: set through the spec's {RESERVED_KEYS[key]!r}, not as an override")
 
     directory = storage_root(storage or spec.storage) / spec.name
-    sweep = Sweep(spec=spec, text=text, directory=directory, groups=())
+    sweep = Sweep(spec=spec, text=text, directory=directory, trials=())
     grid_points = [dict(zip(spec.grid, values)) for values in itertools.product(*spec.grid.values())]
-    groups = []
+    trials = []
     for method in spec.methods:
         for env_index, env in enumerate(spec.environments):
             for point in grid_points:
@@ -492,11 +495,11 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
                 overrides = {key: value for _, layer in layers for key, value in layer.items()}
                 config = resolve_layers(method, env.id, layers)
                 # Keys and values as the registry normalized them (1 -> 1.0 for a float key), so two
-                # spellings of the same config give the same trial key.
+                # spellings of the same config give the same run key.
                 overrides = {key: config[key] for key in sorted(overrides)}
                 dataset_dir = sweep.dataset_dir(env)
-                trials = [
-                    Trial(
+                runs = [
+                    RunSpec(
                         sweep=spec.name,
                         method=method,
                         env=env.id,
@@ -504,13 +507,13 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
                         overrides=overrides,
                         axes={key: config[key] for key in point},
                         config={**config, "seed": seed, "dataset_dir": str(dataset_dir) if dataset_dir else None},
-                        key=trial_key(spec.name, method, env.id, seed, overrides),
+                        key=run_key(spec.name, method, env.id, seed, overrides),
                     )
                     for seed in spec.seeds
                 ]
                 size = spec.seeds_per_trial
-                groups.extend(TrialGroup(tuple(trials[start : start + size])) for start in range(0, len(trials), size))
-    return dataclasses.replace(sweep, groups=tuple(groups))
+                trials.extend(Trial(tuple(runs[start : start + size])) for start in range(0, len(runs), size))
+    return dataclasses.replace(sweep, trials=tuple(trials))
 
 
 def check_method(method: str, path: str) -> None:
@@ -522,7 +525,8 @@ def check_method(method: str, path: str) -> None:
 
 def resolve_layers(method: str, env: str, layers: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     """The resolved config of `layers` merged in order. An unknown key or a bad value is reported at the
-    spec field that sets it; a constraint between keys (which no single field breaks) names the trial."""
+    spec field that sets it; a constraint between keys (which no single field breaks) names the run's
+    method and env."""
     from hiqc.registry import check_value, defaults_for, resolve
 
     defaults = defaults_for(method, env)

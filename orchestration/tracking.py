@@ -1,8 +1,9 @@
 """MLflow bookkeeping of a sweep, written exactly as docs/tracking.md says (the dashboards read that).
 
-Each trial has exactly one MLflow run, found again by its `hiqc.trial_key` tag: a retried or resumed
-trial re-attaches to it, and metric steps at or below the last step already logged are skipped, so a
-trial that repeats steps after restoring an older checkpoint never logs a step twice.
+Each run (one seed of a trial) has exactly one MLflow run, found again by its run key (the `hiqc.trial_key`
+tag, a name kept from before): a retried or resumed run re-attaches to it, and metric steps at or below
+the last step already logged are skipped, so a run that repeats steps after restoring an older
+checkpoint never logs a step twice. The names it writes are those of `hiqc.schema`.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from hiqc.schema import (
     axis_value_label,
     eval_metric,
 )
-from orchestration.spec import Trial, has_credentials
+from orchestration.spec import RunSpec, has_credentials
 
 VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
 # MLflow accepts at most this many params in one log_batch call.
@@ -151,22 +152,22 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def trial_tags(trial: Trial, commit: str) -> dict[str, str]:
+def run_tags(run: RunSpec, commit: str) -> dict[str, str]:
     tags = {
         **SOURCE_TAGS,
         SOURCE_GIT_COMMIT_TAG: commit.removesuffix("-dirty"),
         ATTEMPTS_TAG: "1",
-        SWEEP_TAG: trial.sweep,
-        METHOD_TAG: trial.method,
-        ENV_TAG: trial.env,
-        SEED_TAG: str(trial.seed),
-        RUN_KEY_TAG: trial.key,
-        VARIANT_TAG: trial.variant,
-        OVERRIDES_TAG: json.dumps(trial.overrides, sort_keys=True),
+        SWEEP_TAG: run.sweep,
+        METHOD_TAG: run.method,
+        ENV_TAG: run.env,
+        SEED_TAG: str(run.seed),
+        RUN_KEY_TAG: run.key,
+        VARIANT_TAG: run.variant,
+        OVERRIDES_TAG: json.dumps(run.overrides, sort_keys=True),
         GIT_COMMIT_TAG: commit,
         VERSIONS_TAG: json.dumps(package_versions(), sort_keys=True),
     }
-    tags.update({axis_tag(key): axis_value_label(value) for key, value in trial.axes.items()})
+    tags.update({axis_tag(key): axis_value_label(value) for key, value in run.axes.items()})
     return tags
 
 
@@ -180,7 +181,7 @@ def one_line(text: str) -> str:
 
 
 def find_run(client, experiment_id: str, key: str):
-    """The run of trial `key`, or None. More than one would be a duplicate this module never makes."""
+    """The MLflow run of run key `key`, or None. More than one would be a duplicate this module never makes."""
     runs = client.search_runs(
         [experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'", order_by=["attributes.start_time ASC"]
     )
@@ -188,7 +189,7 @@ def find_run(client, experiment_id: str, key: str):
 
 
 def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
-    """Every run of `sweep`, by trial key."""
+    """Every MLflow run of `sweep`, by run key."""
     runs, token = {}, None
     while True:
         page = client.search_runs(
@@ -214,8 +215,8 @@ def now_ms() -> int:
     return int(time.time() * 1000)
 
 
-class TrialRun:
-    """The MLflow run of one trial, as seen from the process training it."""
+class RunLogger:
+    """The writer of one run's MLflow run, in the process training it."""
 
     def __init__(self, client, run_id: str, status: str, last_train_step: int, last_eval_step: int):
         self.client = client
@@ -226,16 +227,22 @@ class TrialRun:
 
     @classmethod
     def attach(
-        cls, client, experiment_id: str, trial: Trial, spec_text: str, commit: str, dataset: DatasetRecord | None = None
-    ) -> "TrialRun":
-        """Find the trial's run by its key, or create it; make sure it holds the trial's params, dataset and
+        cls,
+        client,
+        experiment_id: str,
+        run_spec: RunSpec,
+        spec_text: str,
+        commit: str,
+        dataset: DatasetRecord | None = None,
+    ) -> "RunLogger":
+        """Find the run's MLflow run by its key, or create it; make sure it holds the run's params, dataset and
         artifacts (a first attempt may have died in between) and, unless it is FINISHED, count the attempt
         and mark it RUNNING."""
-        run = find_run(client, experiment_id, trial.key)
+        run = find_run(client, experiment_id, run_spec.key)
         if run is None:
-            run = client.create_run(experiment_id, run_name=trial.run_name, tags=trial_tags(trial, commit))
+            run = client.create_run(experiment_id, run_name=run_spec.name, tags=run_tags(run_spec, commit))
             found = cls(client, run.info.run_id, run.info.status, -1, -1)
-            found.log_inputs(trial, spec_text, logged_params={}, dataset=dataset, logged_dataset=False)
+            found.log_inputs(run_spec, spec_text, logged_params={}, dataset=dataset, logged_dataset=False)
             return found
         found = cls(
             client,
@@ -247,7 +254,7 @@ class TrialRun:
         if run.info.status == "FINISHED":
             return found
         found.log_inputs(
-            trial,
+            run_spec,
             spec_text,
             logged_params=run.data.params,
             dataset=dataset,
@@ -265,7 +272,7 @@ class TrialRun:
 
     def log_inputs(
         self,
-        trial: Trial,
+        run_spec: RunSpec,
         spec_text: str,
         logged_params: dict[str, str],
         dataset: DatasetRecord | None,
@@ -273,11 +280,11 @@ class TrialRun:
     ) -> None:
         from mlflow.entities import Param
 
-        params = {key: param_value(value) for key, value in sorted(trial.config.items())}
+        params = {key: param_value(value) for key, value in sorted(run_spec.config.items())}
         changed = sorted(key for key, value in logged_params.items() if params.get(key) != value)
         if changed:
             fail(
-                f"trial {trial.run_name}: its resolved config differs from the one its MLflow run {self.run_id} "
+                f"run {run_spec.name}: its resolved config differs from the one its MLflow run {self.run_id} "
                 f"was started with ({', '.join(changed)}); the code's defaults changed, so run it as a new sweep"
             )
         missing = [Param(key, value) for key, value in params.items() if key not in logged_params]
@@ -287,7 +294,7 @@ class TrialRun:
             self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
         present = {artifact.path for artifact in self.client.list_artifacts(self.run_id)}
         if CONFIG_ARTIFACT not in present:
-            self.client.log_text(self.run_id, json.dumps(trial.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
+            self.client.log_text(self.run_id, json.dumps(run_spec.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
         if SPEC_ARTIFACT not in present:
             self.client.log_text(self.run_id, spec_text, SPEC_ARTIFACT)
 
@@ -322,7 +329,7 @@ class TrialRun:
 
 def settle_runs(client, experiment_id: str, sweep: str, errors: dict[str, str]) -> None:
     """After Tune returned, nothing of the sweep runs: a run still RUNNING was stopped (KILLED), or its
-    trial errored for good (`errors`, by trial key; FAILED with the reason)."""
+    trial errored for good (`errors`, by run key; FAILED with the reason)."""
     for key, run in sweep_runs(client, experiment_id, sweep).items():
         if run.info.status == "FINISHED":
             continue

@@ -181,7 +181,7 @@ def trained_past(tracking_uri: str, run_name: str, step: int) -> bool:
 
 
 def backend_runs(postgres: Postgres, experiment: str) -> dict[str, list[str]]:
-    """Run ids by trial key, read straight from the PostgreSQL backend store."""
+    """Run ids by run key, read straight from the PostgreSQL backend store."""
     import sqlalchemy
 
     engine = sqlalchemy.create_engine(
@@ -227,7 +227,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     )
     spec_path = tmp_path / "isolated.yaml"
     spec_path.write_text(text)
-    fetched, missing = parse_spec(text, "isolated").trials
+    fetched, missing = parse_spec(text, "isolated").runs
     env = isolated_cluster["env"]
     log = tmp_path / "driver.log"
     with log.open("w") as out:
@@ -240,7 +240,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     try:
         # The trial's worker, found before the moment to kill it comes.
         wait_for(
-            lambda: trained_past(tracking.url, fetched.run_name, 0) or driver.poll() is not None,
+            lambda: trained_past(tracking.url, fetched.name, 0) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "the trial's first steps",
         )
@@ -248,7 +248,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
         # Training past step 1000 means the checkpoint of step 1000 is in the object store (Tune uploads it
         # while the trial waits).
         wait_for(
-            lambda: trained_past(tracking.url, fetched.run_name, 1000) or driver.poll() is not None,
+            lambda: trained_past(tracking.url, fetched.name, 1000) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "training past step 1000",
         )
@@ -264,7 +264,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     (resumed, *_) = resumed_steps(output, fetched.key)
     assert 1000 <= resumed < KILLABLE["steps"]
     # The memory share of a 0.5 GPU trial, printed by the trial's own process.
-    assert f"trial {fetched.run_name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.450" in output
+    assert f"trial {fetched.name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.450" in output
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
@@ -468,13 +468,13 @@ def test_stage_datasets_copies_the_driver_files_into_the_storage_with_checksums(
     )
     sweep = parse_spec(text, "staged")
     staged = sweep.directory / "data" / STITCH
-    assert sweep.trials[0].config["dataset_dir"] == str(staged)
+    assert sweep.runs[0].config["dataset_dir"] == str(staged)
     datasets.prepare(sweep, workers=1)
     files = sorted(head_only_stitch.glob("*.npz"))
     assert all((staged / path.name).read_bytes() == path.read_bytes() for path in files)
     assert json.loads((staged / "checksums.json").read_text()) == {path.name: sha256_of(path) for path in files}
     unstaged = parse_spec(text.replace("stage_datasets: true", "stage_datasets: false"), "unstaged")
-    assert unstaged.trials[0].config["dataset_dir"] == str(head_only_stitch)
+    assert unstaged.runs[0].config["dataset_dir"] == str(head_only_stitch)
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,7 @@
 """`hiqc report` / `hiqc compare` against a real local MLflow store written exactly as docs/tracking.md says.
 
 The store holds three methods on two tasks with three seeds, with known per-task success values, plus a
-RUNNING run, a FAILED run, a missing trial, a run without hiqc tags, a Gaussian-policy ablation and a
+RUNNING run, a FAILED run, a missing run, a run without hiqc tags, a Gaussian-policy ablation and a
 chunk-size grid. The expected cells below are the means of those values and scipy's percentile bootstrap.
 """
 
@@ -20,7 +20,7 @@ from scipy import stats
 from dashboards import cli
 from dashboards.aggregate import FAILED, MISSING, NO_EVAL, RUNNING, USED, Column, build_table
 from dashboards.compare import compare_columns
-from dashboards.fetch import load_sweep
+from dashboards.fetch import load_runs
 from hiqc.schema import (
     CONFIG_ARTIFACT,
     ENV_TAG,
@@ -270,7 +270,7 @@ def test_overall_is_the_mean_of_task_means_with_a_stratified_interval(report_dir
     assert float(overall["ci_high"]) == pytest.approx((0.80 + high) / 2)
 
 
-def test_running_failed_and_missing_trials_are_counted_not_averaged(report_dir):
+def test_running_failed_and_missing_runs_are_counted_not_averaged(report_dir):
     cells = read_cells(report_dir)
     gcbc_antmaze = cells[(ANTMAZE, "gcbc", "default")]
     assert (gcbc_antmaze[USED], gcbc_antmaze[RUNNING], gcbc_antmaze["expected_seeds"]) == ("2", "1", "3")
@@ -278,12 +278,12 @@ def test_running_failed_and_missing_trials_are_counted_not_averaged(report_dir):
     assert cells[(SCENE, "hiql", "default")][MISSING] == "1"
     assert cells[(ANTMAZE, "hiqc", "policy=gaussian")]["expected_seeds"] == "2"  # a variant's own seeds
     markdown = (report_dir / "table.md").read_text()
-    assert "Trials: 18 expected; 15 used, 1 running, 1 failed, 1 missing." in markdown
+    assert "Runs: 18 expected; 15 used, 1 running, 1 failed, 1 missing." in markdown
     assert "10000 resamples" in markdown and "cells marked n=" in markdown
     page = (report_dir / "report.html").read_text()
     assert "loss became NaN at step 600" in page
     assert "have no hiqc.method/env/seed tags" in page
-    assert "Missing trials" in page
+    assert "Missing runs" in page
 
 
 def test_report_has_figures_as_png_and_svg_embedded_without_network(report_dir):
@@ -308,13 +308,13 @@ def test_runs_are_read_page_by_page(store, monkeypatch):
     from dashboards import fetch
 
     monkeypatch.setattr(fetch, "RUNS_PAGE_SIZE", 4)
-    paged = load_sweep("unit-sweep", store)
+    paged = load_runs("unit-sweep", store)
     assert len(paged.runs) == 23 and len({run.run_id for run in paged.runs}) == 23
     assert len(paged.untagged_run_ids) == 1
 
 
 def test_best_step_is_optimistic_and_says_so(store):
-    table = build_table(load_sweep("unit-sweep", store), "best")
+    table = build_table(load_runs("unit-sweep", store), "best")
     hiql_scene = table.cell(SCENE, Column("hiql"))
     assert hiql_scene.scores == pytest.approx((run_score(0.55), run_score(0.50)))
     assert hiql_scene.steps == (500, FINAL_STEP)
@@ -324,7 +324,7 @@ def test_best_step_is_optimistic_and_says_so(store):
 
 
 def test_exact_step_counts_runs_without_it_as_no_eval(store):
-    table = build_table(load_sweep("unit-sweep", store), 500)
+    table = build_table(load_runs("unit-sweep", store), 500)
     hiqc_antmaze = table.cell(ANTMAZE, Column("hiqc"))
     assert hiqc_antmaze.seeds == (0, 2)
     assert hiqc_antmaze.status_counts[NO_EVAL] == 1
@@ -332,7 +332,7 @@ def test_exact_step_counts_runs_without_it_as_no_eval(store):
 
 
 def test_compare_prints_per_task_differences_with_scipy_intervals(store, capsys):
-    table = build_table(load_sweep("unit-sweep", store))
+    table = build_table(load_runs("unit-sweep", store))
     comparison = compare_columns(table, Column("hiqc"), Column("gcbc"))
     a = np.array([run_score(s) for s in FINAL_SCORES[("hiqc", SCENE, "default")].values()])
     b = np.array([run_score(s) for s in FINAL_SCORES[("gcbc", SCENE, "default")].values()])
@@ -387,7 +387,12 @@ def test_compare_rejects_an_unknown_method(store, capsys):
             "no FINISHED run of experiment 'nothing-finished' has an evaluation at step final (1 running, 1 failed)",
         ),
         ("metric-missing", lambda store: store, [], "is FINISHED but has no eval/task3_success"),
-        ("duplicated", lambda store: store, [], "one run per trial is expected (pick one sweep with --sweep)"),
+        (
+            "duplicated",
+            lambda store: store,
+            [],
+            "one run per method, env, seed and variant is expected (pick one sweep with --sweep)",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys, experiment, uri_of, extra, message):
@@ -400,20 +405,20 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(store, tmp_path, capsys
 
 
 def test_one_sweep_of_a_shared_experiment_can_be_picked(store):
-    sweep = load_sweep("duplicated", store, sweep="second")
+    sweep = load_runs("duplicated", store, sweep="second")
     assert [run.sweep for run in sweep.runs] == ["second"]
     assert sweep.specs == {} and "spec.yaml of run" in sweep.spec_problems["second"]
-    assert load_sweep("duplicated", store, sweep="first").specs["first"].startswith("name: first")
+    assert load_runs("duplicated", store, sweep="first").specs["first"].startswith("name: first")
 
 
 def test_final_step_must_be_the_runs_last_step():
     from dashboards.aggregate import select_score
-    from dashboards.fetch import TrialRun
+    from dashboards.fetch import RunRecord
 
     evals = {key: ((1, 0.1), (500, 0.4)) for key in EVAL_TASK_METRICS}
-    run = TrialRun(
+    run = RunRecord(
         run_id="r",
-        run_name="gcbc/x/s0",
+        name="gcbc/x/s0",
         status="FINISHED",
         sweep="s",
         method="gcbc",
@@ -444,7 +449,7 @@ def test_a_failed_render_leaves_the_previous_report_and_no_partial_files(store, 
 
     monkeypatch.setattr(report, "save_figure", disk_full)
     with pytest.raises(OSError):
-        report.write_report(load_sweep("unit-sweep", store), out, n_resamples=200)
+        report.write_report(load_runs("unit-sweep", store), out, n_resamples=200)
     assert {path.relative_to(out): path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
     assert not list(out.glob(".report-partial-*"))
 
@@ -464,7 +469,7 @@ def test_demo_sweep_follows_the_tracking_contract(store):
         missing=(("hiqc", SCENE, 1),),
     )
     write_demo_sweep(store, demo)
-    sweep = load_sweep("demo", store)
+    sweep = load_runs("demo", store)
     assert {run.variant for run in sweep.runs} == {
         "default",
         "policy=gaussian",

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from dashboards.browser import CHROMIUM, open_in_chromium
-from dashboards.fetch import SweepRuns, TrialRun
+from dashboards.fetch import RunRecord, SweepRuns
 from dashboards.report import write_report
 from hiqc.schema import EVAL_TASK_METRICS, PROGRESS_METRIC
 
@@ -26,9 +26,9 @@ def trial(method, env, seed, final, status="FINISHED", variant="default"):
     if status == "FINISHED":
         histories = {key: tuple((step, final * step / STEPS[-1]) for step in STEPS) for key in EVAL_TASK_METRICS}
         histories[PROGRESS_METRIC] = tuple((step, 900.0) for step in STEPS)
-    return TrialRun(
+    return RunRecord(
         run_id=f"{method}{env}{seed}{variant}",
-        run_name=f"{method}/{env}/s{seed}",
+        name=f"{method}/{env}/s{seed}",
         status=status,
         sweep="browser",
         method=method,

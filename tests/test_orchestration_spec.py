@@ -1,4 +1,4 @@
-"""Sweep specs: validation with one-line errors naming the field, expansion into trials, trial keys,
+"""Sweep specs: validation with one-line errors naming the field, expansion into trials and runs, run keys,
 and the repository's sweeps. Nothing here starts Ray or MLflow."""
 
 from __future__ import annotations
@@ -175,8 +175,8 @@ def test_expansion_layers_axes_variants_and_keys(tmp_path):
         grid={"discount": [0.9, 0.95]},
     )
     sweep = load_spec(write_spec(tmp_path, spec))
-    assert len(sweep.trials) == 2 * 1 * 2 * 2
-    by_name = {trial.run_name: trial for trial in sweep.trials}
+    assert len(sweep.runs) == 2 * 1 * 2 * 2
+    by_name = {run.name: run for run in sweep.runs}
     gcbc = by_name[f"gcbc/{POINTMAZE}/s1/discount=0.9"]
     hiql = by_name[f"hiql/{POINTMAZE}/s0/discount=0.95"]
     assert gcbc.config["batch_size"] == 128 and hiql.config["batch_size"] == 64  # per method beats global
@@ -185,14 +185,14 @@ def test_expansion_layers_axes_variants_and_keys(tmp_path):
     assert gcbc.axes == {"discount": 0.9} and gcbc.variant == "discount=0.9"
     assert "seed" not in gcbc.overrides and gcbc.overrides["discount"] == 0.9
     assert gcbc.config["dataset_dir"] == str(tmp_path / "sweeps" / "spec-test" / "data" / f"{POINTMAZE}-10x100-seed0")
-    assert len({trial.key for trial in sweep.trials}) == len(sweep.trials)
+    assert len({run.key for run in sweep.runs}) == len(sweep.runs)
 
     again = load_spec(write_spec(tmp_path, {**spec, "overrides": {"batch_size": 128, "lr": 1.0}}))
-    assert [trial.key for trial in again.trials] == [trial.key for trial in sweep.trials]
+    assert [run.key for run in again.runs] == [run.key for run in sweep.runs]
     renamed = load_spec(write_spec(tmp_path, {**spec, "name": "other"}))
-    assert not {trial.key for trial in renamed.trials} & {trial.key for trial in sweep.trials}
+    assert not {run.key for run in renamed.runs} & {run.key for run in sweep.runs}
     plain = load_spec(write_spec(tmp_path, VALID))
-    assert {trial.variant for trial in plain.trials} == {"default"}
+    assert {run.variant for run in plain.runs} == {"default"}
 
 
 def test_validate_prints_the_count_and_a_table_of_trials(tmp_path, capsys):
@@ -202,8 +202,8 @@ def test_validate_prints_the_count_and_a_table_of_trials(tmp_path, capsys):
     assert out.startswith(
         "sweep spec-test: 8 runs = 2 methods x 1 environment x 2 grid points x 2 seeds, in 8 trials of 1 seed\n"
     )
-    for index, trial in enumerate(load_spec(path).trials):
-        assert f"  {index:>5}  {trial.key}  {trial.run_name}" in out
+    for index, run in enumerate(load_spec(path).runs):
+        assert f"  {index:>5}  {run.key}  {run.name}" in out
     assert not (tmp_path / "sweeps").exists()
 
 
@@ -212,21 +212,21 @@ def test_validate_prints_the_count_and_a_table_of_trials(tmp_path, capsys):
 )
 def test_seeds_per_trial_groups_seeds_and_keeps_every_run(tmp_path, seeds_per_trial, groups):
     """Each (method, env, grid point)'s seeds in groups of up to seeds_per_trial, in the order listed; the
-    runs (trial keys, names, configs) are the same whatever the grouping."""
+    runs (run keys, names, configs) are the same whatever the grouping."""
     spec = with_fields(seeds=[0, 1, 2], grid={"lr": [0.001, 0.0003]})
     ungrouped = load_spec(write_spec(tmp_path, spec))
     sweep = load_spec(write_spec(tmp_path, {**spec, "seeds_per_trial": seeds_per_trial}))
-    assert sweep.trials == ungrouped.trials
-    assert len(sweep.groups) == 2 * 2 * len(groups)
-    assert [group.seeds for group in sweep.groups[: len(groups)]] == groups
-    for group in sweep.groups:
-        first = group.trials[0]
-        assert {(trial.method, trial.env, json.dumps(trial.overrides)) for trial in group.trials} == {
+    assert sweep.runs == ungrouped.runs
+    assert len(sweep.trials) == 2 * 2 * len(groups)
+    assert [trial.seeds for trial in sweep.trials[: len(groups)]] == groups
+    for trial in sweep.trials:
+        first = trial.runs[0]
+        assert {(run.method, run.env, json.dumps(run.overrides)) for run in trial.runs} == {
             (first.method, first.env, json.dumps(first.overrides))
         }
-        assert group.key == first.key
-    assert len({group.key for group in sweep.groups}) == len(sweep.groups)
-    assert sweep.groups[0].name == f"gcbc/{POINTMAZE}/s{','.join(map(str, groups[0]))}/lr=0.001"
+        assert trial.key == first.key
+    assert len({trial.key for trial in sweep.trials}) == len(sweep.trials)
+    assert sweep.trials[0].name == f"gcbc/{POINTMAZE}/s{','.join(map(str, groups[0]))}/lr=0.001"
 
 
 def test_validate_shows_the_runs_of_each_trial(tmp_path, capsys):
@@ -237,9 +237,9 @@ def test_validate_shows_the_runs_of_each_trial(tmp_path, capsys):
         "sweep spec-test: 6 runs = 2 methods x 1 environment x 1 grid point x 3 seeds, in 4 trials of up to 2 seeds\n"
     )
     sweep = load_spec(path)
-    for index, group in enumerate(sweep.groups):
-        for trial in group.trials:
-            assert f"  {index:>5}  {trial.key}  {trial.run_name}" in out
+    for index, trial in enumerate(sweep.trials):
+        for run in trial.runs:
+            assert f"  {index:>5}  {run.key}  {run.name}" in out
 
 
 def test_redact_uri_hides_credentials():
@@ -266,8 +266,8 @@ def test_repository_sweeps_validate(name):
         pytest.skip(f"methods not in the registry yet: {', '.join(missing)}")
     sweep = load_spec(path)
     spec = sweep.spec
-    assert len(sweep.trials) == REPO_SWEEPS[name] or (
-        REPO_SWEEPS[name] is None and len(sweep.trials) == len(spec.methods) * len(spec.seeds)
+    assert len(sweep.runs) == REPO_SWEEPS[name] or (
+        REPO_SWEEPS[name] is None and len(sweep.runs) == len(spec.methods) * len(spec.seeds)
     )
     if name == "paper_main":
         assert spec.methods == ["gcbc", "qc", "hgcbc", "hgcbcac", "dqc", "crl", "gciql", "hiql", "hiqc"]
@@ -282,17 +282,17 @@ def test_repository_sweeps_validate(name):
             "puzzle-4x6-play-v0",
             "scene-play-v0",
         ]
-        assert {trial.variant for trial in sweep.trials} == {"default"}
+        assert {run.variant for run in sweep.runs} == {"default"}
     if name.startswith("sensitivity"):
         axis = "chunk_size" if name.endswith("chunk") else "subgoal_steps"
-        assert {trial.env for trial in sweep.trials} == {"scene-play-v0"}
-        assert all(set(trial.axes) == {axis} for trial in sweep.trials)
+        assert {run.env for run in sweep.runs} == {"scene-play-v0"}
+        assert all(set(run.axes) == {axis} for run in sweep.runs)
 
 
 def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
     text = yaml.safe_dump({"storage": str(tmp_path / "sweeps"), **VALID}) + "overrides:\n  lr: 3e-4\n"
     sweep = load_spec(write_spec(tmp_path, text))
-    assert {trial.config["lr"] for trial in sweep.trials} == {3e-4}
+    assert {run.config["lr"] for run in sweep.runs} == {3e-4}
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from dashboards.fetch import SweepRuns, TrialRun
+from dashboards.fetch import RunRecord, SweepRuns
 from dashboards.names import ENV_DISPLAY_NAMES
 from dashboards.paper import ABOVE, BELOW, REPRODUCED, compare_with_paper, load_paper_table
 from dashboards.report import write_report
@@ -69,9 +69,9 @@ def test_shipped_table_equals_the_papers_latex_cell_for_cell():
 def trial(method, env, seed, final):
     histories = {key: ((1000, final),) for key in EVAL_TASK_METRICS}
     histories[PROGRESS_METRIC] = ((1000, 900.0),)
-    return TrialRun(
+    return RunRecord(
         run_id=f"{method}{env}{seed}",
-        run_name=f"{method}/{env}/s{seed}",
+        name=f"{method}/{env}/s{seed}",
         status="FINISHED",
         sweep="against",
         method=method,

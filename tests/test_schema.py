@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import yaml
 
-from dashboards.fetch import load_sweep
+from dashboards.fetch import load_runs
 from hiqc.schema import (
     DIVERGED_PREFIX,
     EVAL_OVERALL_METRIC,
@@ -20,7 +20,7 @@ from hiqc.schema import (
     val_metric,
 )
 from orchestration.spec import parse_spec
-from orchestration.tracking import TrialRun, client_for, dataset_record, experiment_id_for
+from orchestration.tracking import RunLogger, client_for, dataset_record, experiment_id_for
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -36,32 +36,32 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
         "storage": str(tmp_path / "sweeps"),
     }
     sweep = parse_spec(yaml.safe_dump(spec), "spec.yaml")
-    finished, diverged = sweep.trials
+    finished, diverged = sweep.runs
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = client_for(store)
     client.create_experiment(sweep.experiment, artifact_location=(tmp_path / "artifacts").as_uri())
     experiment_id = experiment_id_for(client, sweep.experiment)
     dataset = dataset_record(POINTMAZE, "generated", str(tmp_path), {"train.npz": "ab", "val.npz": "cd"}, seed=0)
     rates = {task_result(task): task / 10 for task in TASK_IDS}
-    for trial in sweep.trials:
-        run = TrialRun.attach(client, experiment_id, trial, sweep.text, COMMIT, dataset)
-        run.log_train(
+    for run in sweep.runs:
+        logger = RunLogger.attach(client, experiment_id, run, sweep.text, COMMIT, dataset)
+        logger.log_train(
             500, {train_metric("total_loss"): 0.5, val_metric("total_loss"): 0.6, STEPS_PER_SECOND_METRIC: 9.0}
         )
-        run.log_eval(500, {**rates, OVERALL_RESULT: sum(rates.values()) / len(rates)})
-        if trial is finished:
-            run.finish()
+        logger.log_eval(500, {**rates, OVERALL_RESULT: sum(rates.values()) / len(rates)})
+        if run is finished:
+            logger.finish()
         else:
-            run.fail(DIVERGED_PREFIX + "loss became non-finite at step 600 (train/total_loss)")
+            logger.fail(DIVERGED_PREFIX + "loss became non-finite at step 600 (train/total_loss)")
 
-    loaded = load_sweep(sweep.experiment, store, sweep=sweep.name)
+    loaded = load_runs(sweep.experiment, store, sweep=sweep.name)
     assert loaded.untagged_run_ids == () and loaded.specs == {sweep.name: sweep.text}
     records = {record.seed: record for record in loaded.runs}
     assert sorted(records) == [0, 1]
-    for trial in sweep.trials:
-        record = records[trial.seed]
-        assert (record.run_name, record.sweep, record.method, record.env, record.variant) == (
-            trial.run_name,
+    for run in sweep.runs:
+        record = records[run.seed]
+        assert (record.name, record.sweep, record.method, record.env, record.variant) == (
+            run.name,
             sweep.name,
             "gcbc",
             POINTMAZE,

@@ -123,16 +123,17 @@ def steps(tracking_uri: str, run_id: str, metric: str) -> list[int]:
     return [point.step for point in MlflowClient(tracking_uri).get_metric_history(run_id, metric)]
 
 
-def assert_one_finished_run_per_trial(tracking_uri: str, spec_path: Path) -> dict:
-    """Exactly one FINISHED run per trial, each with every step logged once; returns runs by trial key."""
+def assert_every_run_finished_once(tracking_uri: str, spec_path: Path) -> dict:
+    """Exactly one FINISHED MLflow run per run of the sweep, each with every step logged once; returns them by
+    run key."""
     sweep = load_spec(spec_path)
     runs = runs_of(tracking_uri, sweep.experiment)
     by_key = {run.data.tags[RUN_KEY_TAG]: run for run in runs}
-    assert len(runs) == len(by_key) == len(sweep.trials) and set(by_key) == {trial.key for trial in sweep.trials}
-    for trial in sweep.trials:
-        every, evals, total = trial.config["log_every"], trial.config["eval_every"], trial.config["steps"]
-        run = by_key[trial.key]
-        assert run.info.status == "FINISHED", (trial.run_name, run.info.status, run.data.tags.get(FAILURE_TAG))
+    assert len(runs) == len(by_key) == len(sweep.runs) and set(by_key) == {run_spec.key for run_spec in sweep.runs}
+    for run_spec in sweep.runs:
+        every, evals, total = run_spec.config["log_every"], run_spec.config["eval_every"], run_spec.config["steps"]
+        run = by_key[run_spec.key]
+        assert run.info.status == "FINISHED", (run_spec.name, run.info.status, run.data.tags.get(FAILURE_TAG))
         assert steps(tracking_uri, run.info.run_id, train_metric("total_loss")) == list(range(every, total + 1, every))
         assert steps(tracking_uri, run.info.run_id, STEPS_PER_SECOND_METRIC) == list(range(every, total + 1, every))
         for task in (*map(task_result, TASK_IDS), OVERALL_RESULT):
@@ -279,18 +280,18 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
     assert processes_mentioning(str(sweep.directory)) == []  # the MLflow server and Ray are gone
 
     store = f"sqlite:///{database}"
-    by_key = assert_one_finished_run_per_trial(store, spec_path)
-    for trial in sweep.trials:
-        run = by_key[trial.key]
+    by_key = assert_every_run_finished_once(store, spec_path)
+    for run_spec in sweep.runs:
+        run = by_key[run_spec.key]
         tags = run.data.tags
-        assert run.info.run_name == trial.run_name == f"{trial.method}/{POINTMAZE}/s0"
+        assert run.info.run_name == run_spec.name == f"{run_spec.method}/{POINTMAZE}/s0"
         assert (tags["hiqc.sweep"], tags["hiqc.method"], tags["hiqc.env"], tags["hiqc.seed"]) == (
             "smoke",
-            trial.method,
+            run_spec.method,
             POINTMAZE,
             "0",
         )
-        assert tags["hiqc.variant"] == "default" and json.loads(tags["hiqc.overrides"]) == trial.overrides
+        assert tags["hiqc.variant"] == "default" and json.loads(tags["hiqc.overrides"]) == run_spec.overrides
         assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", tags["hiqc.git_commit"])
         assert set(json.loads(tags["hiqc.versions"])) == {
             "jax",
@@ -304,10 +305,10 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
         }
         assert "hiqc.failure" not in tags
         assert run.data.params == {
-            key: value if isinstance(value, str) else json.dumps(value) for key, value in trial.config.items()
+            key: value if isinstance(value, str) else json.dumps(value) for key, value in run_spec.config.items()
         }
         artifacts = sweep.directory / "mlflow" / "artifacts" / run.info.experiment_id / run.info.run_id / "artifacts"
-        assert json.loads((artifacts / "config.json").read_text()) == trial.config
+        assert json.loads((artifacts / "config.json").read_text()) == run_spec.config
         assert (artifacts / "spec.yaml").read_text() == spec_path.read_text()
         assert 0.0 <= run.data.metrics["eval/overall_success"] <= 1.0
         assert tags["mlflow.source.name"] == "orchestration/trainable.py" and tags["mlflow.source.type"] == "JOB"
@@ -327,7 +328,7 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
     experiment = MlflowClient(store).get_experiment_by_name("smoke")
     assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
     # One line per trial event by default, none of Ray Tune's tables.
-    for trial in sweep.groups:
+    for trial in sweep.trials:
         for event in ("started", "evaluated", "checkpointed", "finished"):
             assert re.search(rf"^\d\d:\d\d:\d\d {event} +{re.escape(trial.name)}", result.stdout, re.MULTILINE), (
                 event,
@@ -336,7 +337,7 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
     assert "Trial status" not in result.stdout + result.stderr
 
     status = hiqc("sweep", "status", "smoke", "--storage", str(tmp_path / "sweeps"), env=base_env())
-    assert status.returncode == 0 and f"sweep smoke: {len(sweep.trials)} finished" in status.stdout, (
+    assert status.returncode == 0 and f"sweep smoke: {len(sweep.runs)} finished" in status.stdout, (
         status.stdout + status.stderr
     )
     again = hiqc("sweep", "run", str(spec_path), env=base_env())
@@ -395,14 +396,14 @@ def test_mlflow_ui_opens_the_sweep_on_its_training_runs(smoke, tmp_path):
         server.wait_until_ready()
         experiment = MlflowClient(server.url).get_experiment_by_name("smoke")
         screenshot = tmp_path / "mlflow.png"
-        run_name = sweep.trials[0].run_name
+        run_name = sweep.runs[0].name
         # The page the sweep's last line says to open, on this server's port.
         page = re.search(r"then open (\S+)\)", result.stdout).group(1).replace("127.0.0.1:5000", server.url[7:])
         assert page == experiment_page(server.url, experiment.experiment_id)
         check = open_in_chromium(page, screenshot, wait_for_text=run_name)
     finally:
         server.stop()
-    assert all(trial.run_name in check.page_text for trial in sweep.trials)
+    assert all(run_spec.name in check.page_text for run_spec in sweep.runs)
     assert f"{POINTMAZE} (" in check.page_text and "orchestration/trainable.py" in check.page_text  # Dataset, Source
     assert "Send your first trace" not in check.page_text
     assert screenshot.stat().st_size > 10_000
@@ -498,7 +499,7 @@ def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(
     assert len(runs) == 2
     for run in runs.values():
         assert not any(password in value for value in [*run.data.params.values(), *run.data.tags.values()])
-    good, diverged = sorted(sweep.trials, key=lambda trial: trial.config["lr"])
+    good, diverged = sorted(sweep.runs, key=lambda run_spec: run_spec.config["lr"])
     assert runs[good.key].info.status == "FINISHED"
     assert steps(mlflow_server, runs[good.key].info.run_id, EVAL_OVERALL_METRIC) == [1000]
     assert runs[diverged.key].info.status == "FAILED" and runs[diverged.key].data.tags[VARIANT_TAG] == "lr=1e+30"
@@ -556,7 +557,7 @@ def test_submitted_sweep_runs_as_a_ray_job(tmp_path, dataset_dir, cluster, mlflo
     logs = client.get_job_logs(job_id)
     assert status == JobStatus.SUCCEEDED, logs[-6000:]
     assert cluster["token"] not in logs
-    assert_one_finished_run_per_trial(mlflow_server, spec_path)
+    assert_every_run_finished_once(mlflow_server, spec_path)
 
     shown = hiqc(
         "sweep",
@@ -595,9 +596,9 @@ def scratch_dir(trial_key: str) -> Path:
     return Path(tempfile.gettempdir()) / "hiqc-trials" / trial_key
 
 
-def resumed_steps(output: str, trial_key: str) -> list[int]:
-    """The steps a trial said it resumed from, in order."""
-    return [int(step) for step in re.findall(rf"\({trial_key}\): resuming from its checkpoint at step (\d+)", output)]
+def resumed_steps(output: str, run_key: str) -> list[int]:
+    """The steps a run said it resumed from, in order."""
+    return [int(step) for step in re.findall(rf"\({run_key}\): resuming from its checkpoint at step (\d+)", output)]
 
 
 def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_failed(
@@ -609,7 +610,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
     training = {**KILLABLE_TRAINING, "steps": 6000}
     spec_path = write_spec(tmp_path, "killed-trial", environments=[source], training=training, max_failures=1)
-    (trial,) = load_spec(spec_path).trials
+    (run_spec,) = load_spec(spec_path).runs
     log = tmp_path / "driver.log"
     with log.open("w") as out:
         driver = subprocess.Popen(
@@ -636,7 +637,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
         )
         first_worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker")
         os.kill(first_worker, signal.SIGKILL)
-        retried = wait_for(lambda: resumed_steps(log.read_text(), trial.key), SWEEP_TIMEOUT_S, "the retry")
+        retried = wait_for(lambda: resumed_steps(log.read_text(), run_spec.key), SWEEP_TIMEOUT_S, "the retry")
         assert 1000 <= retried[0] < training["steps"]
         wait_for(
             lambda: eval_step_reached(mlflow_server, "killed-trial", retried[0] + 2000),
@@ -668,11 +669,11 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     )
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
-    (rerun_from,) = resumed_steps(output, trial.key)
+    (rerun_from,) = resumed_steps(output, run_spec.key)
     assert retried[0] < rerun_from < training["steps"]
-    (run,) = assert_one_finished_run_per_trial(mlflow_server, spec_path).values()
+    (run,) = assert_every_run_finished_once(mlflow_server, spec_path).values()
     assert FAILURE_TAG not in run.data.tags
-    assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
+    assert not scratch_dir(run_spec.key).exists()  # the killed attempts' scratch went with the last attempt
 
 
 @pytest.mark.xfail(
@@ -693,7 +694,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         max_concurrent_trials=1,
     )
     sweep = load_spec(spec_path)
-    first, second = sweep.trials
+    first, second = sweep.runs
     store = f"sqlite:///{sweep.directory / 'mlflow' / 'mlflow.db'}"
     log = tmp_path / "driver.log"
     with log.open("w") as out:
@@ -725,7 +726,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         assert f"is being run by another driver (pid {driver.pid})" in second_driver.stderr
         # Three evaluations in, Tune's saved experiment state holds a checkpoint of the second trial.
         wait_for(
-            lambda: eval_step_reached(server, "killed-driver", 3000, second.run_name),
+            lambda: eval_step_reached(server, "killed-driver", 3000, second.name),
             SWEEP_TIMEOUT_S,
             "the second trial's step 3000",
         )
@@ -741,7 +742,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         lambda: not processes_mentioning(str(sweep.directory / "mlflow")), 60, "the embedded MLflow server to stop"
     )
     # While it ran: the second trial's step of its total, its speed and ETA, and the sweep's projection.
-    line = next(line for line in live.stdout.splitlines() if second.run_name in line)
+    line = next(line for line in live.stdout.splitlines() if second.name in line)
     assert line.split()[0] == "running" and re.search(rf" \d+/{KILLABLE_TRAINING['steps']} +\d+ +\S+ +", line), (
         live.stdout
     )
@@ -749,11 +750,11 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         live.stdout
     )
     shown = hiqc("sweep", "status", "killed-driver", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
-    line = next(line for line in shown.stdout.splitlines() if second.run_name in line)
+    line = next(line for line in shown.stdout.splitlines() if second.name in line)
     assert line.split()[:3] == ["interrupted", "(no", "driver)"], shown.stdout
     before = {run.info.run_name: run for run in runs_of(store, "killed-driver")}
-    assert before[first.run_name].info.status == "FINISHED" and before[second.run_name].info.status == "RUNNING"
-    first_history = steps(store, before[first.run_name].info.run_id, train_metric("total_loss"))
+    assert before[first.name].info.status == "FINISHED" and before[second.name].info.status == "RUNNING"
+    first_history = steps(store, before[first.name].info.run_id, train_metric("total_loss"))
 
     result = hiqc(
         "sweep",
@@ -772,8 +773,8 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
     # No error from Tune's bookkeeping of the checkpoints the killed driver had deleted.
     assert "ERROR" not in output and "Traceback" not in output, output[-6000:]
     assert resumed_steps(output, first.key) == []
-    by_key = assert_one_finished_run_per_trial(store, spec_path)
-    assert by_key[first.key].info.end_time == before[first.run_name].info.end_time
+    by_key = assert_every_run_finished_once(store, spec_path)
+    assert by_key[first.key].info.end_time == before[first.name].info.end_time
     assert steps(store, by_key[first.key].info.run_id, train_metric("total_loss")) == first_history
     assert processes_mentioning(str(sweep.directory)) == []
-    assert not any(scratch_dir(trial.key).exists() for trial in sweep.trials)
+    assert not any(scratch_dir(run_spec.key).exists() for run_spec in sweep.runs)

@@ -21,7 +21,7 @@ from test_sweep_run import (  # noqa: F401 (dataset_dir is a fixture)
     KILLABLE_TRAINING,
     POINTMAZE,
     SWEEP_TIMEOUT_S,
-    assert_one_finished_run_per_trial,
+    assert_every_run_finished_once,
     base_env,
     dataset_dir,
     eval_step_reached,
@@ -102,14 +102,14 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
 
     import hiqc.train
     from orchestration.tracking import client_for, experiment_id_for
-    from orchestration.trainable import TrialRuntime, run_trial
+    from orchestration.trainable import TRIAL_KEY, TrialRuntime, run_trial
 
     spec_path = write_spec(tmp_path, "grouped", environments=[POINTMAZE], seeds=[0, 1], seeds_per_trial=2)
     sweep = load_spec(spec_path)
-    (group,) = sweep.groups
+    (trial,) = sweep.trials
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     runtime = TrialRuntime(
-        groups={group.key: group},
+        trials={trial.key: trial},
         tracking_uri=store,
         experiment_id=experiment_id_for(client_for(store), sweep.experiment),
         spec_text=sweep.text,
@@ -137,12 +137,12 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     crashing = ScriptedTraining(steps=(500, 1000, 1500), diverges={}, crash_after=1000)
     monkeypatch.setattr(hiqc.train, "train_seeds", crashing)
     with pytest.raises(RuntimeError, match="the worker was lost"):
-        run_trial({"group_key": group.key}, runtime)
+        run_trial({TRIAL_KEY: trial.key}, runtime)
     # One Tune checkpoint per checkpoint step, holding both seeds' checkpoints.
     assert [metrics["step"] for metrics, _ in reports] == [500, 1000]
     for _, kept in reports:
         saved = sorted(path.parent.parent.name for path in kept.rglob("checkpoint.json"))
-        assert saved == sorted(trial.key for trial in group.trials)
+        assert saved == sorted(run_spec.key for run_spec in trial.runs)
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
     assert len(runs) == 2 and {run.info.status for run in runs.values()} == {"FAILED"}
     assert all(run.data.tags[FAILURE_TAG] == "errored: RuntimeError: the worker was lost" for run in runs.values())
@@ -150,30 +150,28 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     # The retry resumes both seeds from the step-1000 checkpoint; seed 1 then diverges alone at 1500.
     retry = ScriptedTraining(steps=(500, 1000, 1500, 2000), diverges={1: 1500})
     monkeypatch.setattr(hiqc.train, "train_seeds", retry)
-    run_trial({"group_key": group.key}, runtime)
+    run_trial({TRIAL_KEY: trial.key}, runtime)
     assert retry.resumed_from == [1000, 1000]
     assert crashing.evaluation == retry.evaluation == (3, True)  # the runtime's evaluation settings reach train_seeds
     out = capsys.readouterr().out
-    for trial in group.trials:
-        assert resumed_steps(out, trial.key) == [1000]
-    assert (
-        f"trial {group.trials[1].run_name} ({group.trials[1].key}) diverged: loss became non-finite at step 1500" in out
-    )
+    for run_spec in trial.runs:
+        assert resumed_steps(out, run_spec.key) == [1000]
+    assert f"run {trial.runs[1].name} ({trial.runs[1].key}) diverged: loss became non-finite at step 1500" in out
     # Once seed 1 diverged, each checkpoint step is reported as soon as seed 0 saved its own.
     assert [metrics["step"] for metrics, _ in reports] == [500, 1000, 1500, 2000]
     assert reports[-1][0] == {"step": 2000, "mean_total_loss": 1.0 / 2000, "mean_overall_success": 0.5}
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
-    good, diverged = (runs[trial.key] for trial in group.trials)
+    good, diverged = (runs[run_spec.key] for run_spec in trial.runs)
     assert good.info.status == "FINISHED" and FAILURE_TAG not in good.data.tags
     assert diverged.info.status == "FAILED"
     assert diverged.data.tags[FAILURE_TAG] == "diverged: loss became non-finite at step 1500 (train/total_loss)"
     assert steps(store, good.info.run_id, train_metric("total_loss")) == [500, 1000, 1500, 2000]
     assert steps(store, diverged.info.run_id, train_metric("total_loss")) == [500, 1000]
     assert steps(store, good.info.run_id, EVAL_OVERALL_METRIC) == [500, 1000, 1500, 2000]
-    for trial, run in zip(group.trials, (good, diverged)):
-        assert (run.info.run_name, run.data.tags[SEED_TAG]) == (trial.run_name, str(trial.seed))
-    assert not scratch_dir(group.key).exists()
+    for run_spec, run in zip(trial.runs, (good, diverged)):
+        assert (run.info.run_name, run.data.tags[SEED_TAG]) == (run_spec.name, str(run_spec.seed))
+    assert not scratch_dir(trial.key).exists()
 
 
 def trial_worker_of(driver_pid: int) -> int | None:
@@ -209,7 +207,7 @@ def test_a_killed_group_of_seeds_is_retried_from_both_checkpoints_on_local_ray(t
         max_failures=1,
     )
     sweep = load_spec(spec_path)
-    (group,) = sweep.groups
+    (trial,) = sweep.trials
     validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
     assert "2 runs = 1 method x 1 environment x 1 grid point x 2 seeds, in 1 trial of 2 seeds" in validated.stdout
 
@@ -238,22 +236,22 @@ def test_a_killed_group_of_seeds_is_retried_from_both_checkpoints_on_local_ray(t
             driver.kill()
             driver.wait()
     output = log.read_text()
-    resumed = [resumed_steps(output, trial.key) for trial in group.trials]
+    resumed = [resumed_steps(output, run_spec.key) for run_spec in trial.runs]
     assert resumed[0] == resumed[1] and len(resumed[0]) == 1 and 1000 <= resumed[0][0] < training["steps"], output[
         -6000:
     ]
 
-    by_key = assert_one_finished_run_per_trial(store, spec_path)
-    for trial in group.trials:
-        tags = by_key[trial.key].data.tags
-        assert by_key[trial.key].info.run_name == trial.run_name == f"gcbc/{POINTMAZE}/s{trial.seed}"
+    by_key = assert_every_run_finished_once(store, spec_path)
+    for run_spec in trial.runs:
+        tags = by_key[run_spec.key].data.tags
+        assert by_key[run_spec.key].info.run_name == run_spec.name == f"gcbc/{POINTMAZE}/s{run_spec.seed}"
         assert (tags[SEED_TAG], tags[RUN_KEY_TAG], tags[VARIANT_TAG]) == (
-            str(trial.seed),
-            trial.key,
+            str(run_spec.seed),
+            run_spec.key,
             "default",
         )
         assert FAILURE_TAG not in tags
     status = hiqc("sweep", "status", "grouped-seeds", "--storage", str(tmp_path / "sweeps"), env=base_env())
     assert status.returncode == 0 and "sweep grouped-seeds: 2 finished" in status.stdout, status.stdout + status.stderr
     assert processes_mentioning(str(sweep.directory)) == []
-    assert not scratch_dir(group.key).exists()
+    assert not scratch_dir(trial.key).exists()
