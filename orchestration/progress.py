@@ -1,7 +1,7 @@
-"""How far a sweep has got, for `hiqc sweep status`: each running trial's step, speed, ETA, last
+"""How far a sweep has got, for `hiqc sweep status`: each running run's step, speed, ETA, last
 evaluation and retries, read from its MLflow run, and the sweep's projected finish.
 
-Trials publish their progress through what they log anyway: `perf/steps_per_second` at every log
+Runs publish their progress through what they log anyway: `perf/steps_per_second` at every log
 interval (its steps and timestamps give the step reached and the wall-clock rate, evaluations
 included), the last `eval/overall_success`, and the `hiqc.attempts` tag counted on every (re)start.
 Whether a driver still runs the sweep is its lock in the sweep directory (or, for a submitted sweep,

@@ -321,7 +321,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
         "report", "--experiment", "isolated", "--tracking-uri", tracking.url, "--out", str(tmp_path / "report"), env=env
     )
     assert report.returncode == 0, report.stdout + report.stderr
-    assert "Trials: 2 expected; 1 used, 1 failed." in report.stdout, report.stdout
+    assert "Runs: 2 expected; 1 used, 1 failed." in report.stdout, report.stdout
     assert (tmp_path / "report" / "report.html").is_file()
 
 

@@ -488,7 +488,7 @@ def test_two_node_cluster_runs_a_sweep_and_a_diverged_trial_is_not_retried(
         env=cluster["env"],
     )
     output = result.stdout + result.stderr
-    assert result.returncode == 1, output[-6000:]  # not every trial finished
+    assert result.returncode == 1, output[-6000:]  # not every run finished
     assert f"running on Ray cluster at {cluster['gcs']}" in output
     assert cluster["token"] not in output and password not in output and "MLflow: http://***@127.0.0.1:" in output
     for path in sweep.directory.rglob("*"):
