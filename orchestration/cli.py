@@ -27,7 +27,7 @@ def checked_storage(storage: str) -> str:
 
 def cmd_validate(args) -> int:
     from orchestration.driver import print_trial_table
-    from orchestration.spec import load_spec
+    from orchestration.sweep import load_spec
 
     print_trial_table(load_spec(args.spec))
     return 0
@@ -36,7 +36,7 @@ def cmd_validate(args) -> int:
 def cmd_run(args) -> int:
     from orchestration import cluster
     from orchestration.driver import run_sweep
-    from orchestration.spec import load_spec
+    from orchestration.sweep import load_spec
 
     tracking_uri = checked_tracking_uri(args.tracking_uri)
     address = cluster.check_ray_address(args.address, "--address") if args.address else None
@@ -55,7 +55,7 @@ def cmd_continue(args) -> int:
 def cmd_submit(args) -> int:
     from orchestration import cluster
     from orchestration.job import submit_sweep
-    from orchestration.spec import load_spec
+    from orchestration.sweep import load_spec
 
     tracking_uri = checked_tracking_uri(args.tracking_uri)
     address = cluster.check_dashboard_address(args.address)

@@ -22,8 +22,9 @@ import tempfile
 from pathlib import Path
 
 from hiqc.errors import HiqcError, fail
-from orchestration.spec import Environment, Sweep, generation_size
+from orchestration.spec import Environment
 from orchestration.storage import StoreLocation, is_object_store, write_text_atomically
+from orchestration.sweep import Sweep, generation_size
 
 CHECKSUMS_FILE = "checksums.json"
 NODE_CACHE = Path("~/.cache/hiqc/datasets").expanduser()

@@ -38,8 +38,8 @@ from orchestration.progress import (
     retries,
     run_progress,
 )
-from orchestration.spec import Sweep, generation_size, parse_spec
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path, storage_root, write_text_atomically
+from orchestration.sweep import Sweep, generation_size, parse_spec
 from orchestration.tracking import (
     DatasetRecord,
     client_for,

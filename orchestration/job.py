@@ -19,8 +19,9 @@ from pathlib import Path
 from hiqc.errors import HiqcError, fail
 from orchestration import cluster
 from orchestration.driver import JOB_FILE, SPEC_FILE, check_storage, counted, run_sweep, write_json
-from orchestration.spec import Sweep, has_credentials, parse_spec
+from orchestration.spec import has_credentials
 from orchestration.storage import is_object_store
+from orchestration.sweep import Sweep, parse_spec
 from orchestration.tracking import git_commit
 
 SPEC_ENV = "HIQC_SWEEP_SPEC"

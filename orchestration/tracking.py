@@ -48,7 +48,8 @@ from hiqc.schema import (
     axis_value_label,
     eval_metric,
 )
-from orchestration.spec import RunSpec, has_credentials
+from orchestration.spec import has_credentials
+from orchestration.sweep import RunSpec
 
 VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
 # MLflow accepts at most this many params in one log_batch call.

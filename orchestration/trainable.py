@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, train_metric
 from orchestration import datasets
-from orchestration.spec import RunSpec, Trial
+from orchestration.sweep import RunSpec, Trial
 from orchestration.tracking import DatasetRecord, RunLogger, client_for
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.

@@ -39,7 +39,7 @@ from test_sweep_run import (
 )
 
 from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
-from orchestration.spec import parse_spec
+from orchestration.sweep import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
 STITCH = "pointmaze-medium-stitch-v0"

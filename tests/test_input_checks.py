@@ -11,7 +11,7 @@ from hiqc import yaml_safe
 from hiqc.cli import main
 from hiqc.errors import HiqcError
 from hiqc.registry import METHODS, RANGES, defaults_for, resolve
-from orchestration.spec import parse_spec
+from orchestration.sweep import parse_spec
 
 ENV = "pointmaze-large-navigate-v0"
 # Key names that say "a probability, expectile, quantile or rate".

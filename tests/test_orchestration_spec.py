@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from hiqc.cli import main
-from orchestration.spec import load_spec
+from orchestration.sweep import load_spec
 from orchestration.tracking import redact_uri
 
 REPO = Path(__file__).resolve().parent.parent

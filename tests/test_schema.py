@@ -19,7 +19,7 @@ from hiqc.schema import (
     train_metric,
     val_metric,
 )
-from orchestration.spec import parse_spec
+from orchestration.sweep import parse_spec
 from orchestration.tracking import RunLogger, client_for, dataset_record, experiment_id_for
 
 POINTMAZE = "pointmaze-medium-navigate-v0"

@@ -39,7 +39,7 @@ from hiqc.schema import (
     task_result,
     train_metric,
 )
-from orchestration.spec import load_spec
+from orchestration.sweep import load_spec
 
 pytestmark = pytest.mark.slow
 

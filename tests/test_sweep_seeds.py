@@ -47,7 +47,7 @@ from hiqc.schema import (
     task_result,
     train_metric,
 )
-from orchestration.spec import load_spec
+from orchestration.sweep import load_spec
 
 TASKS = tuple(map(task_result, TASK_IDS))
 
