@@ -107,7 +107,7 @@ def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
                 "tracked elsewhere"
             )
         return args.experiment, args.tracking_uri, args.sweep
-    from orchestration.driver import find_sweep, status_store_uri
+    from orchestration.sweep_files import find_sweep, status_store_uri
 
     record = find_sweep(args.name, Path(args.storage))
     uri = status_store_uri(record, args.tracking_uri)

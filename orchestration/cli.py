@@ -26,7 +26,7 @@ def checked_storage(storage: str) -> str:
 
 
 def cmd_validate(args) -> int:
-    from orchestration.driver import print_trial_table
+    from orchestration.status import print_trial_table
     from orchestration.sweep import load_spec
 
     print_trial_table(load_spec(args.spec))
@@ -45,7 +45,8 @@ def cmd_run(args) -> int:
 
 def cmd_continue(args) -> int:
     from orchestration import cluster
-    from orchestration.driver import find_sweep, run_sweep
+    from orchestration.driver import run_sweep
+    from orchestration.sweep_files import find_sweep
 
     tracking_uri = checked_tracking_uri(args.tracking_uri)
     address = cluster.check_ray_address(args.address, "--address") if args.address else None
@@ -63,7 +64,8 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from orchestration.driver import find_sweep, show_status
+    from orchestration.status import show_status
+    from orchestration.sweep_files import find_sweep
 
     return show_status(find_sweep(args.name, checked_storage(args.storage)), checked_tracking_uri(args.tracking_uri))
 

@@ -1,45 +1,32 @@
 """The sweep driver: it prepares the datasets, starts (or reaches) MLflow and Ray, runs the trials with
-Ray Tune, and settles their MLflow runs when Tune returns.
-
-The sweep directory (`<storage>/<name>/`, a directory or an object-store prefix) holds:
-
-- `spec.yaml`: the spec as written; `resume` and `rerun-failed` read it back;
-- `sweep.json`: the experiment and where it is tracked (a tracking URI without its credentials, or
-  null for the embedded server, with the address of the embedded server last started);
-- `job.json`: a submitted sweep's Ray Job id and dashboard address;
-- `driver.lock`: locked by the driver running the sweep (its pid inside); for an object store, on the
-  driver's machine (`~/.cache/hiqc/driver-locks/`);
-- `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only);
-- `data/`: datasets generated offline for the sweep, and staged ones, with their checksums;
-- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
+Ray Tune, and settles their MLflow runs when Tune returns. What it keeps in the sweep directory is
+listed in `orchestration.sweep_files`; what it prints of the runs' states, in `orchestration.status`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import json
 import os
 import signal
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 from hiqc.errors import fail
-from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG
 from orchestration import cluster, datasets
-from orchestration.progress import (
-    Progress,
-    clock_text,
-    driver_is_running,
-    duration_text,
-    projected_finish,
-    retries,
-    run_progress,
+from orchestration.status import counted, print_states, run_states
+from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
+from orchestration.sweep import Sweep, generation_size
+from orchestration.sweep_files import (
+    LOCK_FILE,
+    MLFLOW_DIR,
+    RECORD_FILE,
+    SPEC_FILE,
+    TUNE_DIR,
+    tracking_uri_of,
+    write_json,
 )
-from orchestration.storage import StoreLocation, check_reachable, driver_lock_path, storage_root, write_text_atomically
-from orchestration.sweep import Sweep, generation_size, parse_spec
 from orchestration.tracking import (
     DatasetRecord,
     client_for,
@@ -48,70 +35,12 @@ from orchestration.tracking import (
     git_commit,
     redact_uri,
     settle_runs,
-    sweep_runs,
     without_credentials,
 )
 from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
 
-TUNE_DIR = "tune"
-MLFLOW_DIR = "mlflow"
-SPEC_FILE = "spec.yaml"
-RECORD_FILE = "sweep.json"
-JOB_FILE = "job.json"
-LOCK_FILE = "driver.lock"
 CHECKPOINTS_KEPT = 2
 GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
-
-# How a run's MLflow status and failure tag read as its state, in the order states are listed.
-STATES = ("finished", "running", "pending", "failed", "diverged", "killed", "interrupted")
-# Shown in the summary even at zero.
-ALWAYS_COUNTED = ("finished", "running", "pending", "failed")
-# A run still RUNNING in MLflow whose sweep no driver runs (it was killed, or its machine went down).
-INTERRUPTED = "interrupted"
-
-
-def find_sweep(name: str, storage: str) -> Sweep:
-    """The sweep `name` found again under `storage` (a directory or an object-store URI), from the spec
-    saved when it first ran."""
-    root = storage_root(storage)
-    if isinstance(root, StoreLocation):
-        check_reachable(root, write=False)
-    spec_file = root / name / SPEC_FILE
-    if not spec_file.is_file():
-        fail(
-            f"no sweep named {name!r} in {root} (no {SPEC_FILE} in {root / name}); "
-            f"pass --storage if the spec set another storage"
-        )
-    return parse_spec(spec_file.read_text(encoding="utf-8"), str(spec_file), storage=root)
-
-
-def read_json(path: Path | StoreLocation) -> dict:
-    return json.loads(path.read_text()) if path.is_file() else {}
-
-
-def write_json(path: Path | StoreLocation, data: dict) -> None:
-    write_text_atomically(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
-
-
-def tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
-    """The tracking server the sweep reports to: --tracking-uri, else the one it used before, else the
-    spec's; None for the embedded server."""
-    recorded = read_json(sweep.directory / RECORD_FILE)
-    return given or recorded.get("tracking_uri") or sweep.spec.mlflow.tracking_uri
-
-
-def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
-    """Where to read the sweep's runs from: its tracking server; for the embedded store, its server
-    while one runs (the SQLite file has one writer, which may be creating its tables), else the SQLite
-    file itself. None when no run can have been recorded yet."""
-    uri = tracking_uri_of(sweep, given)
-    if uri:
-        return uri
-    embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
-    if embedded and cluster.server_answers(embedded):
-        return embedded
-    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
-    return f"sqlite:///{database}" if database.is_file() else None
 
 
 def check_storage(sweep: Sweep, tracking_uri: str | None) -> None:
@@ -410,154 +339,3 @@ def error_reason(error: BaseException) -> str:
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
     exception_lines = [line for line in lines if line.split(":", 1)[0].split(".")[-1].endswith(("Error", "Exception"))]
     return (exception_lines or lines or [type(error).__name__])[-1]
-
-
-def run_states(sweep: Sweep, client, experiment_id: str | None) -> dict[str, tuple[str, object]]:
-    """Each run's state and MLflow run (None before it started), by run key."""
-    found = sweep_runs(client, experiment_id, sweep.name) if experiment_id else {}
-    return {run.key: (run_state(found.get(run.key)), found.get(run.key)) for run in sweep.runs}
-
-
-def run_state(run) -> str:
-    if run is None or run.info.status == "SCHEDULED":
-        return "pending"
-    if run.info.status == "FAILED":
-        return "diverged" if run.data.tags.get(FAILURE_TAG, "").startswith(DIVERGED_PREFIX) else "failed"
-    return run.info.status.lower()
-
-
-def print_states(sweep: Sweep, states: dict[str, tuple[str, object]], client=None) -> None:
-    """The sweep's one-line summary, then a line per run; with `client` (a driver runs the sweep), the
-    running runs' progress and the sweep's projected finish."""
-    now = time.time()
-    progress = {
-        run.key: run_progress(client, states[run.key][1], run.config["steps"])
-        for run in sweep.runs
-        if client and states[run.key][0] == "running"
-    }
-    counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
-    summary = ", ".join(f"{count} {state}" for state, count in counts.items() if count or state in ALWAYS_COUNTED)
-    if progress:
-        finish = projected_finish(
-            [
-                max(
-                    (eta for run in trial.runs if (eta := eta_of(progress.get(run.key), now)) is not None),
-                    default=None,
-                )
-                for trial in sweep.trials
-                if any(run.key in progress for run in trial.runs)
-            ],
-            [
-                trial.runs[0].config["steps"]
-                for trial in sweep.trials
-                if all(states[run.key][0] == "pending" for run in trial.runs)
-            ],
-            sweep.spec.max_concurrent_trials,
-            [p.wall_rate for p in progress.values() if p and p.wall_rate],
-        )
-        summary += (
-            "; projected finish: unknown until a running trial logs twice"
-            if finish is None
-            else f"; projected finish {clock_text(finish)} (in {duration_text(finish)})"
-        )
-    print(f"sweep {sweep.name}: {summary}")
-    width = max(len(run.name) for run in sweep.runs)
-    state_width = max(len("state"), *(len(state_label(state)) for state, _ in states.values()))
-    print(
-        f"  {'state':<{state_width}} {'run':<{width}} {'key':<16} {'step':>15} {'steps/s':>7} {'ETA':>6} "
-        f"{'success':>7} {'retries':>7}  failure"
-    )
-    for spec in sweep.runs:
-        state, run = states[spec.key]
-        success = run.data.metrics.get(EVAL_OVERALL_METRIC) if run else None
-        failure = run.data.tags.get(FAILURE_TAG, "") if run else ""
-        now_at = progress.get(spec.key)
-        step = f"{now_at.step}/{now_at.total}" if now_at else ""
-        speed = f"{now_at.steps_per_second:.0f}" if now_at and now_at.steps_per_second else ""
-        print(
-            f"  {state_label(state):<{state_width}} {spec.name:<{width}} {spec.key:<16} {step:>15} {speed:>7} "
-            f"{duration_text(eta_of(now_at, now)):>6} {'' if success is None else f'{success:.3f}':>7} "
-            f"{retries(run):>7}  {failure}"
-        )
-
-
-def eta_of(progress: Progress | None, now: float) -> float | None:
-    return progress.eta_seconds(now) if progress else None
-
-
-def state_label(state: str) -> str:
-    return "interrupted (no driver)" if state == INTERRUPTED else state
-
-
-def counted(count: int, noun: str) -> str:
-    return f"{count} {noun}{'' if count == 1 else 's'}"
-
-
-def print_trial_table(sweep: Sweep) -> None:
-    """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials and
-    the runs (seeds) each trains."""
-    spec = sweep.spec
-    points = len(sweep.runs) // (len(spec.methods) * len(spec.environments) * len(spec.seeds))
-    sizes = {len(trial.runs) for trial in sweep.trials}
-    per_trial = counted(max(sizes), "seed") if len(sizes) == 1 else f"up to {counted(max(sizes), 'seed')}"
-    print(
-        f"sweep {sweep.name}: {counted(len(sweep.runs), 'run')} = {counted(len(spec.methods), 'method')} x "
-        f"{counted(len(spec.environments), 'environment')} x {counted(points, 'grid point')} x "
-        f"{counted(len(spec.seeds), 'seed')}, in {counted(len(sweep.trials), 'trial')} of {per_trial}"
-    )
-    print(f"directory: {sweep.directory}")
-    if spec.mlflow.tracking_uri:
-        tracking = redact_uri(spec.mlflow.tracking_uri)
-    elif isinstance(sweep.directory, StoreLocation):
-        tracking = "none set (an object-store sweep needs mlflow.tracking_uri or --tracking-uri)"
-    else:
-        tracking = (
-            f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE}"
-        )
-    print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
-    eval_workers, eval_in_background = spec.resources.evaluation()
-    evaluation = (
-        f"{'in the background' if eval_in_background else 'between updates'} with "
-        f"{counted(eval_workers, 'env worker') if eval_workers else 'its envs in-process'}"
-    )
-    print(
-        f"each trial (its seeds in one process): {spec.resources.cpu:g} CPU, {spec.resources.gpu:g} GPU, evaluated "
-        f"{evaluation}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; "
-        f"retried up to {spec.max_failures} times"
-    )
-    width = max(len(run.name) for run in sweep.runs)
-    print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
-    for index, trial in enumerate(sweep.trials):
-        for run in trial.runs:
-            overrides = json.dumps(run.overrides, sort_keys=True)
-            print(f"  {index:>5}  {run.key:<16}  {run.name:<{width}}  {overrides}")
-
-
-def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
-    """What `hiqc sweep status` shows: a submitted sweep's job, then every run's state."""
-    from orchestration.job import describe_job
-
-    job = read_json(sweep.directory / JOB_FILE)
-    lock = driver_lock_path(sweep.directory, LOCK_FILE)
-    # An object-store sweep's lock is on its driver's machine: seen from another one, whether a driver
-    # runs is unknown (None), and running runs keep their state.
-    driver = driver_is_running(lock) if lock.exists() or isinstance(sweep.directory, Path) else None
-    if job:
-        line, job_running = describe_job(job)
-        print(line)
-        driver = driver or job_running
-    uri = status_store_uri(sweep, tracking_uri)
-    experiment_id = None
-    if uri:
-        client = client_for(uri)
-        experiment = client.get_experiment_by_name(sweep.experiment)
-        experiment_id = experiment.experiment_id if experiment else None
-        print(f"MLflow: {redact_uri(uri)} (experiment {sweep.experiment!r})")
-    else:
-        client = None
-        print("MLflow: nothing recorded yet")
-    states = run_states(sweep, client, experiment_id)
-    if driver is False:
-        states = {key: (INTERRUPTED if state == "running" else state, run) for key, (state, run) in states.items()}
-    print_states(sweep, states, client if driver is not False else None)
-    return 0

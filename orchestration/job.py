@@ -18,10 +18,12 @@ from pathlib import Path
 
 from hiqc.errors import HiqcError, fail
 from orchestration import cluster
-from orchestration.driver import JOB_FILE, SPEC_FILE, check_storage, counted, run_sweep, write_json
+from orchestration.driver import check_storage, run_sweep
 from orchestration.spec import has_credentials
+from orchestration.status import counted
 from orchestration.storage import is_object_store
 from orchestration.sweep import Sweep, parse_spec
+from orchestration.sweep_files import JOB_FILE, SPEC_FILE, write_json
 from orchestration.tracking import git_commit
 
 SPEC_ENV = "HIQC_SWEEP_SPEC"
@@ -64,18 +66,6 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
     print(f"follow it: ray job logs --follow {job_id} --address {address}")
     print(f"its runs: hiqc sweep status {sweep.name} --storage {sweep.directory.parent}")
     return 0
-
-
-def describe_job(job: dict) -> tuple[str, bool]:
-    """One line on a submitted sweep's job and its state on the cluster (or why that cannot be read), and
-    whether the job (the sweep's driver) may still be running."""
-    from ray.job_submission import JobStatus
-
-    try:
-        state = cluster.job_client(job["address"]).get_job_status(job["job_id"])
-    except HiqcError as err:
-        return f"job {job['job_id']} at {job['address']}: unknown ({err})", True
-    return f"job {job['job_id']} at {job['address']}: {state.value}", state in (JobStatus.PENDING, JobStatus.RUNNING)
 
 
 def main(argv: list[str] | None = None) -> int:

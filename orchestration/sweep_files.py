@@ -1,0 +1,74 @@
+"""The sweep directory (`<storage>/<name>/`, a directory or an object-store prefix), its files, and
+where the sweep's runs are tracked. It holds:
+
+- `spec.yaml`: the spec as written; `resume` and `rerun-failed` read it back;
+- `sweep.json`: the experiment and where it is tracked (a tracking URI without its credentials, or
+  null for the embedded server, with the address of the embedded server last started);
+- `job.json`: a submitted sweep's Ray Job id and dashboard address;
+- `driver.lock`: locked by the driver running the sweep (its pid inside); for an object store, on the
+  driver's machine (`~/.cache/hiqc/driver-locks/`);
+- `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only);
+- `data/`: datasets generated offline for the sweep, and staged ones, with their checksums;
+- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hiqc.errors import fail
+from orchestration import cluster
+from orchestration.storage import StoreLocation, check_reachable, storage_root, write_text_atomically
+from orchestration.sweep import Sweep, parse_spec
+
+TUNE_DIR = "tune"
+MLFLOW_DIR = "mlflow"
+SPEC_FILE = "spec.yaml"
+RECORD_FILE = "sweep.json"
+JOB_FILE = "job.json"
+LOCK_FILE = "driver.lock"
+
+
+def find_sweep(name: str, storage: str) -> Sweep:
+    """The sweep `name` found again under `storage` (a directory or an object-store URI), from the spec
+    saved when it first ran."""
+    root = storage_root(storage)
+    if isinstance(root, StoreLocation):
+        check_reachable(root, write=False)
+    spec_file = root / name / SPEC_FILE
+    if not spec_file.is_file():
+        fail(
+            f"no sweep named {name!r} in {root} (no {SPEC_FILE} in {root / name}); "
+            f"pass --storage if the spec set another storage"
+        )
+    return parse_spec(spec_file.read_text(encoding="utf-8"), str(spec_file), storage=root)
+
+
+def read_json(path: Path | StoreLocation) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_json(path: Path | StoreLocation, data: dict) -> None:
+    write_text_atomically(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
+    """The tracking server the sweep reports to: --tracking-uri, else the one it used before, else the
+    spec's; None for the embedded server."""
+    recorded = read_json(sweep.directory / RECORD_FILE)
+    return given or recorded.get("tracking_uri") or sweep.spec.mlflow.tracking_uri
+
+
+def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
+    """Where to read the sweep's runs from: its tracking server; for the embedded store, its server
+    while one runs (the SQLite file has one writer, which may be creating its tables), else the SQLite
+    file itself. None when no run can have been recorded yet."""
+    uri = tracking_uri_of(sweep, given)
+    if uri:
+        return uri
+    embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
+    if embedded and cluster.server_answers(embedded):
+        return embedded
+    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
+    return f"sqlite:///{database}" if database.is_file() else None
