@@ -27,21 +27,12 @@ from dashboards.names import ENV_DISPLAY_NAMES, METHOD_DISPLAY_NAMES
 from dashboards.paper import load_paper_table
 from hiqc.schema import (
     CONFIG_ARTIFACT,
-    ENV_TAG,
     EVAL_OVERALL_METRIC,
     EVAL_TASK_METRICS,
     FAILURE_TAG,
-    GIT_COMMIT_TAG,
-    METHOD_TAG,
-    OVERRIDES_TAG,
     PROGRESS_METRIC,
-    RUN_KEY_TAG,
-    SEED_TAG,
     SPEC_ARTIFACT,
-    SWEEP_TAG,
-    VARIANT_TAG,
-    VERSIONS_TAG,
-    axis_tag,
+    hiqc_tags,
     run_name,
     train_metric,
     variant_label,
@@ -168,19 +159,18 @@ def _write_run(
     overrides_json = json.dumps(overrides, sort_keys=True)
     variant = variant_label({key: str(value) for key, value in overrides.items()})
     run_key = hashlib.sha256(json.dumps([demo.experiment, method, env, seed, overrides_json]).encode()).hexdigest()
-    tags = {
-        SWEEP_TAG: demo.experiment,
-        METHOD_TAG: method,
-        ENV_TAG: env,
-        SEED_TAG: str(seed),
-        RUN_KEY_TAG: run_key,
-        VARIANT_TAG: variant,
-        OVERRIDES_TAG: overrides_json,
-        GIT_COMMIT_TAG: GIT_COMMIT,
-        VERSIONS_TAG: json.dumps(VERSIONS, sort_keys=True),
-    }
-    if axis is not None:
-        tags[axis_tag(axis[0])] = axis[1]
+    tags = hiqc_tags(
+        sweep=demo.experiment,
+        method=method,
+        env=env,
+        seed=seed,
+        key=run_key,
+        variant=variant,
+        overrides=overrides,
+        axes=dict([axis] if axis is not None else []),
+        git_commit=GIT_COMMIT,
+        versions=VERSIONS,
+    )
     if status == "FAILED":
         tags[FAILURE_TAG] = "loss became NaN at step 412000"
     run = client.create_run(experiment_id, tags=tags, run_name=run_name(method, env, [seed], variant))

@@ -121,6 +121,35 @@ def axis_value_label(value: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
+def hiqc_tags(
+    *,
+    sweep: str,
+    method: str,
+    env: str,
+    seed: int,
+    key: str,
+    variant: str,
+    overrides: dict[str, Any],
+    axes: dict[str, str],
+    git_commit: str,
+    versions: dict[str, str],
+) -> dict[str, str]:
+    """The `hiqc.*` tags a run starts with (docs/tracking.md): its identity, its overrides, its grid
+    values (`axes`: axis_value_label by key) and its provenance."""
+    return {
+        SWEEP_TAG: sweep,
+        METHOD_TAG: method,
+        ENV_TAG: env,
+        SEED_TAG: str(seed),
+        RUN_KEY_TAG: key,
+        VARIANT_TAG: variant,
+        OVERRIDES_TAG: json.dumps(overrides, sort_keys=True),
+        GIT_COMMIT_TAG: git_commit,
+        VERSIONS_TAG: json.dumps(versions, sort_keys=True),
+        **{axis_tag(axis): label for axis, label in axes.items()},
+    }
+
+
 def variant_label(labels: dict[str, str]) -> str:
     """What distinguishes a run from its sweep's other runs of the same method, env and seed: its grid
     values (`labels`: axis_value_label by key) as `key=value,...`, DEFAULT_VARIANT without any."""

@@ -26,27 +26,20 @@ from hiqc.schema import (
     DATASET_CONTEXT,
     DATASET_CONTEXT_TAG,
     DATASET_DIGEST_LENGTH,
-    ENV_TAG,
     ERRORED_PREFIX,
     EVAL_OVERALL_METRIC,
     EXPERIMENT_KIND_TAG,
     FAILURE_TAG,
-    GIT_COMMIT_TAG,
-    METHOD_TAG,
     MODEL_TRAINING_KIND,
-    OVERRIDES_TAG,
     PROGRESS_METRIC,
     RUN_KEY_TAG,
-    SEED_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SOURCE_TAGS,
     SPEC_ARTIFACT,
     SWEEP_TAG,
-    VARIANT_TAG,
-    VERSIONS_TAG,
-    axis_tag,
     axis_value_label,
     eval_metric,
+    hiqc_tags,
 )
 from orchestration.spec import has_credentials
 from orchestration.sweep import RunSpec
@@ -154,22 +147,23 @@ def package_versions() -> dict[str, str]:
 
 
 def run_tags(run: RunSpec, commit: str) -> dict[str, str]:
-    tags = {
+    return {
         **SOURCE_TAGS,
         SOURCE_GIT_COMMIT_TAG: commit.removesuffix("-dirty"),
         ATTEMPTS_TAG: "1",
-        SWEEP_TAG: run.sweep,
-        METHOD_TAG: run.method,
-        ENV_TAG: run.env,
-        SEED_TAG: str(run.seed),
-        RUN_KEY_TAG: run.key,
-        VARIANT_TAG: run.variant,
-        OVERRIDES_TAG: json.dumps(run.overrides, sort_keys=True),
-        GIT_COMMIT_TAG: commit,
-        VERSIONS_TAG: json.dumps(package_versions(), sort_keys=True),
+        **hiqc_tags(
+            sweep=run.sweep,
+            method=run.method,
+            env=run.env,
+            seed=run.seed,
+            key=run.key,
+            variant=run.variant,
+            overrides=run.overrides,
+            axes={key: axis_value_label(value) for key, value in run.axes.items()},
+            git_commit=commit,
+            versions=package_versions(),
+        ),
     }
-    tags.update({axis_tag(key): axis_value_label(value) for key, value in run.axes.items()})
-    return tags
 
 
 def param_value(value: Any) -> str:

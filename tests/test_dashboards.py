@@ -27,17 +27,13 @@ from hiqc.schema import (
     EVAL_OVERALL_METRIC,
     EVAL_TASK_METRICS,
     FAILURE_TAG,
-    GIT_COMMIT_TAG,
     METHOD_TAG,
-    OVERRIDES_TAG,
     PROGRESS_METRIC,
-    RUN_KEY_TAG,
     SEED_TAG,
     SPEC_ARTIFACT,
     SWEEP_TAG,
     VARIANT_TAG,
-    VERSIONS_TAG,
-    axis_tag,
+    hiqc_tags,
     train_metric,
 )
 
@@ -92,18 +88,18 @@ def log_run(
     """One run with exactly the tags, params, metrics and artifacts of docs/tracking.md."""
     overrides = {} if variant == "default" else dict([variant.split("=")])
     overrides_json = json.dumps(overrides, sort_keys=True)
-    tags = {
-        SWEEP_TAG: sweep,
-        METHOD_TAG: method,
-        ENV_TAG: env,
-        SEED_TAG: str(seed),
-        RUN_KEY_TAG: hashlib.sha256(f"{sweep}{method}{env}{seed}{overrides_json}".encode()).hexdigest()[:16],
-        VARIANT_TAG: variant,
-        OVERRIDES_TAG: overrides_json,
-        GIT_COMMIT_TAG: "abc1234",
-        VERSIONS_TAG: json.dumps({"jax": "0.7.2", "mlflow": "3.18.0", "hiqc": "0.1.0"}, sort_keys=True),
-        **{axis_tag(key): value for key, value in (axes or {}).items()},
-    }
+    tags = hiqc_tags(
+        sweep=sweep,
+        method=method,
+        env=env,
+        seed=seed,
+        key=hashlib.sha256(f"{sweep}{method}{env}{seed}{overrides_json}".encode()).hexdigest()[:16],
+        variant=variant,
+        overrides=overrides,
+        axes=axes or {},
+        git_commit="abc1234",
+        versions={"jax": "0.7.2", "mlflow": "3.18.0", "hiqc": "0.1.0"},
+    )
     if failure:
         tags[FAILURE_TAG] = failure
     suffix = "" if variant == "default" else f"/{variant}"
