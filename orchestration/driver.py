@@ -90,6 +90,11 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
 
     from orchestration.events import EventLog
 
+    if not verbose:
+        # Ray's newer console output prints its experiment header and result paths whatever the verbosity;
+        # its older reporter prints nothing at verbosity 0, and the event log says what happens.
+        os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
+
     resources = sweep.spec.resources
     trainable = tune.with_resources(
         tune.with_parameters(run_trial, runtime=runtime),
@@ -297,6 +302,7 @@ def drive(
             eval_workers=eval_workers,
             eval_in_background=eval_in_background,
             datasets=dataset_records(sweep),
+            ray_logs=verbose,
         )
         errors: dict[str, str] = {}
         try:

@@ -4,7 +4,9 @@ when Tune returns."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -22,7 +24,15 @@ from orchestration.progress import (
 )
 from orchestration.storage import StoreLocation, driver_lock_path
 from orchestration.sweep import Sweep
-from orchestration.sweep_files import JOB_FILE, LOCK_FILE, MLFLOW_DIR, read_json, status_store_uri
+from orchestration.sweep_files import (
+    JOB_FILE,
+    LOCK_FILE,
+    MLFLOW_DIR,
+    embedded_store_uri,
+    read_json,
+    status_store_uri,
+    tracking_uri_of,
+)
 from orchestration.tracking import client_for, redact_uri, sweep_runs
 
 # How a run's MLflow status and failure tag read as its state, in the order states are listed.
@@ -47,15 +57,22 @@ def run_state(run) -> str:
     return run.info.status.lower()
 
 
-def print_states(sweep: Sweep, states: dict[str, tuple[str, object]], client=None) -> None:
-    """The sweep's one-line summary, then a line per run; with `client` (a driver runs the sweep), the
-    running runs' progress and the sweep's projected finish."""
-    now = time.time()
-    progress = {
+def running_progress(sweep: Sweep, states: dict[str, tuple[str, object]], client) -> dict[str, Progress | None]:
+    """The progress of each running run, by run key."""
+    return {
         run.key: run_progress(client, states[run.key][1], run.config["steps"])
         for run in sweep.runs
-        if client and states[run.key][0] == "running"
+        if states[run.key][0] == "running"
     }
+
+
+def print_states(
+    sweep: Sweep, states: dict[str, tuple[str, object]], progress: dict[str, Progress | None] | None = None
+) -> None:
+    """The sweep's one-line summary, then a line per run; with `progress` (a driver runs the sweep), the
+    running runs' progress and the sweep's projected finish."""
+    now = time.time()
+    progress = progress or {}
     counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
     summary = ", ".join(f"{count} {state}" for state, count in counts.items() if count or state in ALWAYS_COUNTED)
     if progress:
@@ -168,6 +185,8 @@ def describe_job(job: dict) -> tuple[str, bool]:
 
 def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
     """What `hiqc sweep status` shows: a submitted sweep's job, then every run's state."""
+    from mlflow.exceptions import MlflowException
+
     job = read_json(sweep.directory / JOB_FILE)
     lock = driver_lock_path(sweep.directory, LOCK_FILE)
     # An object-store sweep's lock is on its driver's machine: seen from another one, whether a driver
@@ -178,17 +197,47 @@ def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
         print(line)
         driver = driver or job_running
     uri = status_store_uri(sweep, tracking_uri)
-    experiment_id = None
-    if uri:
+    embedded_server = tracking_uri_of(sweep, tracking_uri) is None and uri is not None and uri.startswith("http")
+    try:
+        states, progress = read_status(sweep, uri, driver, quick=embedded_server)
+    except MlflowException:
+        if not embedded_server:
+            raise
+        # The embedded server went between its health check and these reads: its sweep has just ended (or
+        # its driver was killed), and its SQLite file has no writer now.
+        uri = embedded_store_uri(sweep)
+        states, progress = read_status(sweep, uri, driver_is_running(lock))
+    print(f"MLflow: {redact_uri(uri)} (experiment {sweep.experiment!r})" if uri else "MLflow: nothing recorded yet")
+    print_states(sweep, states, progress)
+    return 0
+
+
+def read_status(sweep: Sweep, uri: str | None, driver: bool | None, quick: bool = False):
+    """Each run's state and, while a driver may run the sweep, the running runs' progress. `quick`: the
+    embedded server on this machine, whose requests are not retried for minutes (if it does not answer at
+    once, it has stopped)."""
+    if uri is None:
+        return run_states(sweep, None, None), {}
+    with contextlib.ExitStack() as stack:
+        if quick:
+            stack.enter_context(environment(MLFLOW_HTTP_REQUEST_MAX_RETRIES="1", MLFLOW_HTTP_REQUEST_TIMEOUT="30"))
         client = client_for(uri)
         experiment = client.get_experiment_by_name(sweep.experiment)
-        experiment_id = experiment.experiment_id if experiment else None
-        print(f"MLflow: {redact_uri(uri)} (experiment {sweep.experiment!r})")
-    else:
-        client = None
-        print("MLflow: nothing recorded yet")
-    states = run_states(sweep, client, experiment_id)
-    if driver is False:
-        states = {key: (INTERRUPTED if state == "running" else state, run) for key, (state, run) in states.items()}
-    print_states(sweep, states, client if driver is not False else None)
-    return 0
+        states = run_states(sweep, client, experiment.experiment_id if experiment else None)
+        if driver is False:
+            return {key: (INTERRUPTED if s == "running" else s, run) for key, (s, run) in states.items()}, {}
+        return states, running_progress(sweep, states, client)
+
+
+@contextlib.contextmanager
+def environment(**variables: str):
+    saved = {name: os.environ.get(name) for name in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value

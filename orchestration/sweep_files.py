@@ -70,5 +70,10 @@ def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
     embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
     if embedded and cluster.server_answers(embedded):
         return embedded
+    return embedded_store_uri(sweep)
+
+
+def embedded_store_uri(sweep: Sweep) -> str | None:
+    """The embedded store's SQLite file, None before a driver created it."""
     database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
     return f"sqlite:///{database}" if database.is_file() else None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -48,6 +49,9 @@ class TrialRuntime:
     eval_workers: int
     eval_in_background: bool
     datasets: dict[str, DatasetRecord] = dataclasses.field(default_factory=dict)  # by dataset id
+    # With `hiqc sweep run --verbose`: Ray's own log lines from the trial (each checkpoint it persists)
+    # reach the driver; by default the driver's event log says the same in one line.
+    ray_logs: bool = False
 
 
 class TrialNames:
@@ -145,6 +149,8 @@ def tune_metrics(step: int, runs: list[TrackedRun]) -> dict[str, float]:
 
 def run_trial(config: dict, runtime: TrialRuntime) -> None:
     trial = runtime.trials[config[TRIAL_KEY]]
+    if not runtime.ray_logs:
+        logging.getLogger("ray.train").setLevel(logging.WARNING)
     limit_gpu_memory(runtime.gpu_fraction)
     if GPU_MEMORY_VARIABLE in os.environ:
         print(f"trial {trial.name}: {GPU_MEMORY_VARIABLE}={os.environ[GPU_MEMORY_VARIABLE]}", flush=True)

@@ -49,3 +49,24 @@ def pointmaze_arrays(pointmaze_dir):
     from hiqc.data import load_arrays
 
     return load_arrays(POINTMAZE, pointmaze_dir)
+
+
+# The suite runs on two pytest-xdist workers (scripts/test.sh): much of its time is spent waiting on
+# subprocesses (Ray nodes, MLflow servers, sweeps), so a second worker fills it. Tests that share one of
+# these module-scoped fixtures run on one worker, so that each is started once.
+SHARED_FIXTURES = {
+    "smoke": "smoke-sweep",
+    "cluster": "ray-cluster",
+    "mlflow_server": "ray-cluster",
+    "isolated_cluster": "isolated-cluster",
+    "services": "isolated-cluster",
+    "services_starting": "isolated-cluster",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        groups = {SHARED_FIXTURES[name] for name in item.fixturenames if name in SHARED_FIXTURES}
+        if groups:
+            (group,) = groups  # a test that needs two of them would start one twice
+            item.add_marker(pytest.mark.xdist_group(group))

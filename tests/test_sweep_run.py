@@ -31,6 +31,7 @@ from hiqc.schema import (
     FAILURE_TAG,
     OVERALL_RESULT,
     RUN_KEY_TAG,
+    SEED_TAG,
     STEPS_PER_SECOND_METRIC,
     TASK_IDS,
     VARIANT_TAG,
@@ -334,7 +335,8 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
                 event,
                 result.stdout[-3000:],
             )
-    assert "Trial status" not in result.stdout + result.stderr
+    for ray_output in ("Trial status", "Configuration for experiment", "Checkpoint successfully created"):
+        assert ray_output not in result.stdout + result.stderr, ray_output
 
     status = hiqc("sweep", "status", "smoke", "--storage", str(tmp_path / "sweeps"), env=base_env())
     assert status.returncode == 0 and f"sweep smoke: {len(sweep.runs)} finished" in status.stdout, (
@@ -604,13 +606,24 @@ def resumed_steps(output: str, run_key: str) -> list[int]:
 def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_failed(
     tmp_path, dataset_dir, cluster, mlflow_server, token_in_env
 ):
-    """The trial's worker is killed twice: the first time Tune retries it (max_failures 1) from its last
-    checkpoint; the second time the trial fails for good, and `hiqc sweep rerun-failed` finishes it
-    from its last checkpoint. All along, one MLflow run with every step logged once."""
+    """One trial trains two seeds. Its worker is killed twice: the first time Tune retries it
+    (max_failures 1) and both seeds resume from their own checkpoints; the second time the trial fails
+    for good, and `hiqc sweep rerun-failed` finishes both from their last checkpoints. All along, one
+    MLflow run per seed, with its own tags and every step logged once."""
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
     training = {**KILLABLE_TRAINING, "steps": 6000}
-    spec_path = write_spec(tmp_path, "killed-trial", environments=[source], training=training, max_failures=1)
-    (run_spec,) = load_spec(spec_path).runs
+    spec_path = write_spec(
+        tmp_path,
+        "killed-trial",
+        environments=[source],
+        seeds=[0, 1],
+        seeds_per_trial=2,
+        training=training,
+        max_failures=1,
+    )
+    (trial,) = load_spec(spec_path).trials
+    validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
+    assert "2 runs = 1 method x 1 environment x 1 grid point x 2 seeds, in 1 trial of 2 seeds" in validated.stdout
     log = tmp_path / "driver.log"
     with log.open("w") as out:
         driver = subprocess.Popen(
@@ -628,6 +641,13 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
             stdout=out,
             stderr=subprocess.STDOUT,
         )
+
+    def resumed_together() -> list[int]:
+        """The steps both seeds resumed from (the two seeds of a trial resume at the same step)."""
+        first, second = (resumed_steps(log.read_text(), run_spec.key) for run_spec in trial.runs)
+        assert first == second[: len(first)] or second == first[: len(second)], (first, second)
+        return first if len(first) == len(second) else []
+
     try:
         # By the second evaluation, Tune holds the checkpoint of step 1000.
         wait_for(
@@ -637,7 +657,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
         )
         first_worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker")
         os.kill(first_worker, signal.SIGKILL)
-        retried = wait_for(lambda: resumed_steps(log.read_text(), run_spec.key), SWEEP_TIMEOUT_S, "the retry")
+        retried = wait_for(resumed_together, SWEEP_TIMEOUT_S, "the retry")
         assert 1000 <= retried[0] < training["steps"]
         wait_for(
             lambda: eval_step_reached(mlflow_server, "killed-trial", retried[0] + 2000),
@@ -652,8 +672,9 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
         if driver.poll() is None:
             driver.kill()
             driver.wait()
-    (run,) = runs_of(mlflow_server, "killed-trial")
-    assert run.info.status == "FAILED" and run.data.tags[FAILURE_TAG].startswith("errored: "), run.data.tags
+    runs = runs_of(mlflow_server, "killed-trial")
+    assert len(runs) == 2 and all(run.info.status == "FAILED" for run in runs), [run.info for run in runs]
+    assert all(run.data.tags[FAILURE_TAG].startswith("errored: ") for run in runs), [run.data.tags for run in runs]
 
     result = hiqc(
         "sweep",
@@ -669,18 +690,19 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     )
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
-    (rerun_from,) = resumed_steps(output, run_spec.key)
-    assert retried[0] < rerun_from < training["steps"]
-    (run,) = assert_every_run_finished_once(mlflow_server, spec_path).values()
-    assert FAILURE_TAG not in run.data.tags
-    assert not scratch_dir(run_spec.key).exists()  # the killed attempts' scratch went with the last attempt
+    reruns = [resumed_steps(output, run_spec.key) for run_spec in trial.runs]
+    assert reruns[0] == reruns[1] and len(reruns[0]) == 1 and retried[0] < reruns[0][0] < training["steps"], reruns
+    by_key = assert_every_run_finished_once(mlflow_server, spec_path)
+    for run_spec in trial.runs:
+        run = by_key[run_spec.key]
+        assert run.info.run_name == run_spec.name == f"gcbc/{POINTMAZE}/s{run_spec.seed}"
+        assert (run.data.tags[SEED_TAG], run.data.tags[RUN_KEY_TAG]) == (str(run_spec.seed), run_spec.key)
+        assert FAILURE_TAG not in run.data.tags
+    status = hiqc("sweep", "status", "killed-trial", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
+    assert status.returncode == 0 and "sweep killed-trial: 2 finished" in status.stdout, status.stdout + status.stderr
+    assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
 
 
-@pytest.mark.xfail(
-    reason="known defect after merging the cluster-storage and live-progress work: `hiqc sweep status` run while "
-    "the driver is alive does not list the running trial (passes once the driver is gone); open",
-    strict=False,
-)
 def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster):
     """The driver (with its embedded MLflow server) is killed while the second of two trials runs;
     `hiqc sweep resume` finishes that one from its checkpoint and leaves the first (a short one) alone."""
@@ -690,7 +712,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         "killed-driver",
         environments=[source],
         training=KILLABLE_TRAINING,
-        grid={"steps": [1000, KILLABLE_TRAINING["steps"]]},
+        grid={"steps": [1000, 6000]},
         max_concurrent_trials=1,
     )
     sweep = load_spec(spec_path)
@@ -730,7 +752,13 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
             SWEEP_TIMEOUT_S,
             "the second trial's step 3000",
         )
-        live = hiqc("sweep", "status", "killed-driver", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
+        # Its worker stopped while `hiqc sweep status` reads, so that the run is still running when it does.
+        worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the second trial's worker")
+        os.kill(worker, signal.SIGSTOP)
+        try:
+            live = hiqc("sweep", "status", "killed-driver", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
+        finally:
+            os.kill(worker, signal.SIGCONT)
         driver.kill()
         driver.wait()
     finally:
@@ -742,10 +770,9 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
         lambda: not processes_mentioning(str(sweep.directory / "mlflow")), 60, "the embedded MLflow server to stop"
     )
     # While it ran: the second trial's step of its total, its speed and ETA, and the sweep's projection.
+    assert live.returncode == 0, live.stdout + live.stderr
     line = next(line for line in live.stdout.splitlines() if second.name in line)
-    assert line.split()[0] == "running" and re.search(rf" \d+/{KILLABLE_TRAINING['steps']} +\d+ +\S+ +", line), (
-        live.stdout
-    )
+    assert line.split()[0] == "running" and re.search(rf" \d+/{second.config['steps']} +\d+ +\S+ +", line), live.stdout
     assert "sweep killed-driver: 1 finished, 1 running, 0 pending, 0 failed; projected finish" in live.stdout, (
         live.stdout
     )
@@ -769,7 +796,7 @@ def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir,
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
     (resumed,) = resumed_steps(output, second.key)
-    assert 1000 <= resumed < KILLABLE_TRAINING["steps"]
+    assert 1000 <= resumed < second.config["steps"]
     # No error from Tune's bookkeeping of the checkpoints the killed driver had deleted.
     assert "ERROR" not in output and "Traceback" not in output, output[-6000:]
     assert resumed_steps(output, first.key) == []

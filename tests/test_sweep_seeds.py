@@ -2,17 +2,14 @@
 seed keeps its own MLflow run, metrics and checkpoint.
 
 The trial's bookkeeping in one process (scripted training standing in for `train_seeds`): a crash and
-its retry from the Tune checkpoint, and a seed that diverges alone. Then a real sweep on a local Ray with
-its embedded MLflow server, its trial worker killed mid-run and retried from both seeds' checkpoints.
+its retry from the Tune checkpoint, and a seed that diverges alone. A real two-seed trial whose worker is
+killed and retried on a Ray cluster is in test_sweep_run.py.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -43,7 +40,6 @@ from hiqc.schema import (
     SEED_TAG,
     STEPS_PER_SECOND_METRIC,
     TASK_IDS,
-    VARIANT_TAG,
     task_result,
     train_metric,
 )
@@ -171,87 +167,4 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     assert steps(store, good.info.run_id, EVAL_OVERALL_METRIC) == [500, 1000, 1500, 2000]
     for run_spec, run in zip(trial.runs, (good, diverged)):
         assert (run.info.run_name, run.data.tags[SEED_TAG]) == (run_spec.name, str(run_spec.seed))
-    assert not scratch_dir(trial.key).exists()
-
-
-def trial_worker_of(driver_pid: int) -> int | None:
-    """The process of the one live Tune trial of the local Ray that the driver started: looked for among
-    the driver's own descendants only, never another sweep's processes on this machine."""
-    import psutil
-
-    found = []
-    for process in psutil.Process(driver_pid).children(recursive=True):
-        try:
-            if "ImplicitFunc" in " ".join(process.cmdline()):
-                found.append(process.pid)
-        except psutil.Error:  # gone in between
-            continue
-    return found[0] if len(found) == 1 else None
-
-
-@pytest.mark.slow
-# `dataset_dir` is test_sweep_run's fixture, imported above so that pytest finds it here.
-def test_a_killed_group_of_seeds_is_retried_from_both_checkpoints_on_local_ray(tmp_path, dataset_dir):  # noqa: F811
-    """Two seeds in one trial on a local Ray with the embedded MLflow server; the trial's worker is
-    killed after the step-2000 evaluation, and Tune's retry resumes both seeds from their checkpoints.
-    Afterwards: one FINISHED run per seed, with its own tags and every step logged once."""
-    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
-    training = {**KILLABLE_TRAINING, "steps": 4000}
-    spec_path = write_spec(
-        tmp_path,
-        "grouped-seeds",
-        environments=[source],
-        seeds=[0, 1],
-        seeds_per_trial=2,
-        training=training,
-        max_failures=1,
-    )
-    sweep = load_spec(spec_path)
-    (trial,) = sweep.trials
-    validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
-    assert "2 runs = 1 method x 1 environment x 1 grid point x 2 seeds, in 1 trial of 2 seeds" in validated.stdout
-
-    store = f"sqlite:///{sweep.directory / 'mlflow' / 'mlflow.db'}"
-    log = tmp_path / "driver.log"
-    with log.open("w") as out:
-        driver = subprocess.Popen(
-            [str(BIN / "hiqc"), "sweep", "run", str(spec_path)], env=base_env(), stdout=out, stderr=subprocess.STDOUT
-        )
-    try:
-        server = wait_for(
-            lambda: next(
-                (line.split()[1] for line in log.read_text().splitlines() if line.startswith("MLflow: http://")), None
-            ),
-            SWEEP_TIMEOUT_S,
-            "the MLflow server",
-        )
-        # By the second evaluation, Tune holds the checkpoint of step 1000 of both seeds.
-        wait_for(
-            lambda: eval_step_reached(server, "grouped-seeds", 2000), SWEEP_TIMEOUT_S, "the evaluation at step 2000"
-        )
-        os.kill(wait_for(lambda: trial_worker_of(driver.pid), 60, "the trial's worker"), signal.SIGKILL)
-        assert driver.wait(SWEEP_TIMEOUT_S) == 0, log.read_text()[-6000:]
-    finally:
-        if driver.poll() is None:
-            driver.kill()
-            driver.wait()
-    output = log.read_text()
-    resumed = [resumed_steps(output, run_spec.key) for run_spec in trial.runs]
-    assert resumed[0] == resumed[1] and len(resumed[0]) == 1 and 1000 <= resumed[0][0] < training["steps"], output[
-        -6000:
-    ]
-
-    by_key = assert_every_run_finished_once(store, spec_path)
-    for run_spec in trial.runs:
-        tags = by_key[run_spec.key].data.tags
-        assert by_key[run_spec.key].info.run_name == run_spec.name == f"gcbc/{POINTMAZE}/s{run_spec.seed}"
-        assert (tags[SEED_TAG], tags[RUN_KEY_TAG], tags[VARIANT_TAG]) == (
-            str(run_spec.seed),
-            run_spec.key,
-            "default",
-        )
-        assert FAILURE_TAG not in tags
-    status = hiqc("sweep", "status", "grouped-seeds", "--storage", str(tmp_path / "sweeps"), env=base_env())
-    assert status.returncode == 0 and "sweep grouped-seeds: 2 finished" in status.stdout, status.stdout + status.stderr
-    assert processes_mentioning(str(sweep.directory)) == []
     assert not scratch_dir(trial.key).exists()

@@ -1,0 +1,68 @@
+"""`hiqc sweep status` on an embedded store whose server stops between its health check and the reads
+(the sweep has just ended): the runs are read from the SQLite file instead, in seconds, not after
+minutes of retries."""
+
+from __future__ import annotations
+
+import http.server
+import threading
+import time
+
+import yaml
+
+from hiqc.cli import main
+from orchestration.sweep import parse_spec
+from orchestration.sweep_files import MLFLOW_DIR, RECORD_FILE, SPEC_FILE, write_json
+from orchestration.tracking import RunLogger, client_for, experiment_id_for
+
+POINTMAZE = "pointmaze-medium-navigate-v0"
+COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+class HealthOnly(http.server.BaseHTTPRequestHandler):
+    """Answers MLflow's health check, and nothing else (as a server that is shutting down)."""
+
+    def do_GET(self):
+        self.send_response(200 if self.path == "/health" else 503)
+        self.end_headers()
+
+    do_POST = do_GET
+
+    def log_message(self, *args):
+        pass
+
+
+def test_status_reads_the_sqlite_file_when_the_embedded_server_stops_answering(tmp_path, capsys):
+    spec = {
+        "name": "ending",
+        "methods": ["gcbc"],
+        "environments": [{"id": POINTMAZE, "source": "generate", "episodes": 10, "episode_steps": 100}],
+        "seeds": [0, 1],
+        "storage": str(tmp_path / "sweeps"),
+    }
+    text = yaml.safe_dump(spec)
+    sweep = parse_spec(text, "spec.yaml")
+    sweep.directory.mkdir(parents=True)
+    (sweep.directory / SPEC_FILE).write_text(text)
+    client = client_for(f"sqlite:///{sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
+    experiment_id = experiment_id_for(client, sweep.experiment)
+    for run in sweep.runs:
+        RunLogger.attach(client, experiment_id, run, text, COMMIT).finish()
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), HealthOnly)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}"
+        write_json(sweep.directory / RECORD_FILE, {"embedded_server": url, "experiment": sweep.experiment})
+        started = time.monotonic()
+        assert main(["sweep", "status", "ending", "--storage", str(tmp_path / "sweeps")]) == 0
+        elapsed = time.monotonic() - started
+    finally:
+        server.shutdown()
+    shown = capsys.readouterr().out
+    assert f"MLflow: sqlite:///{sweep.directory / MLFLOW_DIR / 'mlflow.db'}" in shown, shown
+    assert "sweep ending: 2 finished, 0 running, 0 pending, 0 failed" in shown, shown
+    for run in sweep.runs:
+        assert any(line.split()[:2] == ["finished", run.name] for line in shown.splitlines()), shown
+    # MLflow's default retries of a failing server take minutes.
+    assert elapsed < 30, elapsed
