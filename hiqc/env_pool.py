@@ -16,14 +16,14 @@ This module does not import JAX: a worker process only needs numpy and the envir
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
 import itertools
 import multiprocessing
-import os
 import traceback
 
 import numpy as np
+
+from hiqc.environ import environment
 
 
 def make_env(dataset_id: str):
@@ -114,21 +114,6 @@ def serve(connection, dataset_id: str, count: int) -> None:
 # W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide (on two
 # cores, two workers went from 1.1x to 1.8x the in-process speed with this).
 WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
-@contextlib.contextmanager
-def environment(values: dict[str, str]):
-    """`os.environ` with `values` set (a spawned process copies it at start), restored after."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 class WorkerError(RuntimeError):

@@ -4,12 +4,11 @@ when Tune returns."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import time
 from pathlib import Path
 
+from hiqc.environ import environment
 from hiqc.errors import HiqcError
 from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG
 from orchestration import cluster
@@ -39,6 +38,8 @@ from orchestration.tracking import client_for, redact_uri, sweep_runs
 STATES = ("finished", "running", "pending", "failed", "diverged", "killed", "interrupted")
 # Shown in the summary even at zero.
 ALWAYS_COUNTED = ("finished", "running", "pending", "failed")
+# MLflow's client settings for the embedded server on this machine (its defaults retry for minutes).
+QUICK_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_TIMEOUT": "30"}
 # A run still RUNNING in MLflow whose sweep no driver runs (it was killed, or its machine went down).
 INTERRUPTED = "interrupted"
 
@@ -218,26 +219,10 @@ def read_status(sweep: Sweep, uri: str | None, driver: bool | None, quick: bool 
     once, it has stopped)."""
     if uri is None:
         return run_states(sweep, None, None), {}
-    with contextlib.ExitStack() as stack:
-        if quick:
-            stack.enter_context(environment(MLFLOW_HTTP_REQUEST_MAX_RETRIES="1", MLFLOW_HTTP_REQUEST_TIMEOUT="30"))
+    with environment(QUICK_REQUESTS if quick else {}):
         client = client_for(uri)
         experiment = client.get_experiment_by_name(sweep.experiment)
         states = run_states(sweep, client, experiment.experiment_id if experiment else None)
         if driver is False:
             return {key: (INTERRUPTED if s == "running" else s, run) for key, (s, run) in states.items()}, {}
         return states, running_progress(sweep, states, client)
-
-
-@contextlib.contextmanager
-def environment(**variables: str):
-    saved = {name: os.environ.get(name) for name in variables}
-    os.environ.update(variables)
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
