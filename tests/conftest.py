@@ -25,6 +25,27 @@ TINY = {
 }
 
 
+def small_config(method="hiql", **overrides):
+    """A resolved config of `method` on the pointmaze dataset, as small as training and evaluating get:
+    for tests of the training loop's bookkeeping (intervals, checkpoints, resumes), not of learning."""
+    from hiqc.registry import resolve
+
+    return resolve(
+        method,
+        POINTMAZE,
+        {
+            **TINY,
+            "hidden_dims": [32, 32],
+            "batch_size": 64,
+            "log_every": 20,
+            "eval_every": 40,
+            "checkpoint_every": 20,
+            "eval_episodes": 1,
+            **overrides,
+        },
+    )
+
+
 @pytest.fixture(scope="session")
 def pointmaze_dir(tmp_path_factory):
     """A directory holding pointmaze-medium-navigate-v0.npz and -val.npz, generated offline."""

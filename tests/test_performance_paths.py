@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import POINTMAZE, TINY
+from conftest import POINTMAZE, TINY, small_config
 
 from hiqc.compilation_cache import enable_compilation_cache
 from hiqc.data import to_device
@@ -110,31 +110,13 @@ def test_vmapped_seeds_equal_each_seed_alone(method, pointmaze_arrays):
         assert_trees_close({k: v[index] for k, v in stacked_metrics.items()}, metrics)
 
 
-def run_config(**overrides):
-    return resolve(
-        "hiql",
-        POINTMAZE,
-        {
-            **TINY,
-            "hidden_dims": [32, 32],
-            "batch_size": 64,
-            "log_every": 20,
-            "eval_every": 40,
-            "checkpoint_every": 20,
-            "eval_episodes": 1,
-            "steps": 80,
-            **overrides,
-        },
-    )
-
-
 def history(run_dir, kind="train"):
     lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     return {line["step"]: line for line in lines if line["kind"] == kind}
 
 
 def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arrays):
-    config = run_config()
+    config = small_config(steps=80)
     seeds = [0, 1]
     results = train_seeds(
         config, seeds, [tmp_path / f"group{s}" for s in seeds], progress=False, arrays=pointmaze_arrays
@@ -157,7 +139,7 @@ def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arr
 
 
 def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, pointmaze_arrays):
-    config = run_config()
+    config = small_config(steps=80)
     straight = train_seeds(config, [0, 1], [tmp_path / "s0", tmp_path / "s1"], progress=False, arrays=pointmaze_arrays)
 
     def stop_after(calls):
@@ -184,7 +166,7 @@ def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, 
 def test_a_diverged_seed_is_named(tmp_path, pointmaze_arrays):
     from hiqc.train import TrainingDiverged
 
-    config = run_config(lr=1e30, steps=40, eval_every=40)
+    config = small_config(lr=1e30, steps=40, eval_every=40)
     with pytest.raises(TrainingDiverged, match="seed 0: loss became non-finite") as raised:
         train_seeds(config, [0, 1], [tmp_path / "a", tmp_path / "b"], progress=False, arrays=pointmaze_arrays)
     assert sorted(raised.value.by_seed) == [0, 1]
@@ -257,7 +239,7 @@ def test_compilation_cache_directory_and_switch(tmp_path, monkeypatch):
 
 
 def test_background_evaluation_records_the_same_results_in_order(tmp_path, pointmaze_arrays):
-    config = run_config()
+    config = small_config(steps=80)
     evals = []
     foreground = train(config, tmp_path / "fg", progress=False, arrays=pointmaze_arrays)
     background = train(
@@ -276,7 +258,7 @@ def test_background_evaluation_records_the_same_results_in_order(tmp_path, point
 def test_an_evaluation_running_at_its_checkpoint_is_run_again_after_a_restart(tmp_path, pointmaze_arrays):
     from hiqc import checkpoint
 
-    config = run_config()
+    config = small_config(steps=80)
     train(config, tmp_path / "straight", progress=False, arrays=pointmaze_arrays)
     calls = {"n": 0}
 

@@ -5,29 +5,11 @@ import json
 import jax
 import numpy as np
 import pytest
-from conftest import POINTMAZE, TINY
+from conftest import small_config
 
 from hiqc.data import to_device
-from hiqc.registry import resolve
 from hiqc.schema import train_metric
 from hiqc.train import Callbacks, TrainingDiverged, init_state, make_agent, make_update, train
-
-
-def small_config(method="hiql", **overrides):
-    return resolve(
-        method,
-        POINTMAZE,
-        {
-            **TINY,
-            "hidden_dims": [32, 32],
-            "batch_size": 64,
-            "log_every": 20,
-            "eval_every": 40,
-            "checkpoint_every": 20,
-            "eval_episodes": 1,
-            **overrides,
-        },
-    )
 
 
 def loss_history(run_dir):
