@@ -27,9 +27,9 @@ from orchestration.sweep_files import (
     JOB_FILE,
     LOCK_FILE,
     MLFLOW_DIR,
+    embedded_read_uri,
     embedded_store_uri,
     read_json,
-    status_store_uri,
     tracking_uri_of,
 )
 from orchestration.tracking import client_for, redact_uri, sweep_runs
@@ -197,8 +197,9 @@ def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
         line, job_running = describe_job(job)
         print(line)
         driver = driver or job_running
-    uri = status_store_uri(sweep, tracking_uri)
-    embedded_server = tracking_uri_of(sweep, tracking_uri) is None and uri is not None and uri.startswith("http")
+    tracked = tracking_uri_of(sweep, tracking_uri)
+    uri = tracked or embedded_read_uri(sweep)
+    embedded_server = tracked is None and uri is not None and uri.startswith("http")
     try:
         states, progress = read_status(sweep, uri, driver, quick=embedded_server)
     except MlflowException:

@@ -61,12 +61,14 @@ def tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
 
 
 def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
-    """Where to read the sweep's runs from: its tracking server; for the embedded store, its server
-    while one runs (the SQLite file has one writer, which may be creating its tables), else the SQLite
-    file itself. None when no run can have been recorded yet."""
-    uri = tracking_uri_of(sweep, given)
-    if uri:
-        return uri
+    """Where to read the sweep's runs from: its tracking server, else its embedded store (see
+    `embedded_read_uri`). None when no run can have been recorded yet."""
+    return tracking_uri_of(sweep, given) or embedded_read_uri(sweep)
+
+
+def embedded_read_uri(sweep: Sweep) -> str | None:
+    """Where to read an embedded store: its server while one runs (the SQLite file has one writer, which
+    may be creating its tables), else the SQLite file itself."""
     embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
     if embedded and cluster.server_answers(embedded):
         return embedded
