@@ -703,7 +703,7 @@ def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_faile
     assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
 
 
-def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster):
+def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster, token_in_env):
     """The driver (with its embedded MLflow server) is killed while the second of two trials runs;
     `hiqc sweep resume` finishes that one from its checkpoint and leaves the first (a short one) alone."""
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
