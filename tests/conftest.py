@@ -46,21 +46,47 @@ def small_config(method="hiql", **overrides):
     )
 
 
+def untrained_and_trained(method, steps, overrides, arrays, out_dir):
+    """(untrained, trained) overall success of one run of a learning test: `steps` gradient steps with
+    TINY and `overrides`, evaluated at step 0 and at the end."""
+    import json
+
+    from hiqc.registry import resolve
+    from hiqc.train import train
+
+    every = {"log_every": steps, "eval_every": steps, "checkpoint_every": steps}
+    config = resolve(method, POINTMAZE, {**TINY, **every, **overrides, "steps": steps, "eval_at_start": True})
+    train(config, out_dir, arrays=arrays, progress=False)
+    lines = [json.loads(line) for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
+    evals = {line["step"]: line["overall"] for line in lines if line["kind"] == "eval"}
+    return evals[0], evals[steps]
+
+
 @pytest.fixture(scope="session")
-def pointmaze_dir(tmp_path_factory):
-    """A directory holding pointmaze-medium-navigate-v0.npz and -val.npz, generated offline."""
+def pointmaze_dir(tmp_path_factory, worker_id):
+    """A directory holding pointmaze-medium-navigate-v0.npz and -val.npz, generated offline once per test
+    session: the pytest-xdist workers share pytest's temporary root, and the first one to take the lock
+    writes it there."""
+    import fcntl
+
     from hiqc.data.generate import generate
 
-    directory = tmp_path_factory.mktemp("ogbench-data")
-    generate(
-        POINTMAZE,
-        directory,
-        num_episodes=POINTMAZE_EPISODES,
-        episode_steps=POINTMAZE_EPISODE_STEPS,
-        seed=0,
-        workers=2,
-        progress=False,
-    )
+    root = tmp_path_factory.getbasetemp()
+    directory = (root if worker_id == "master" else root.parent) / "ogbench-data"
+    done = directory / "generated"
+    with open(f"{directory}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_file():
+            generate(
+                POINTMAZE,
+                directory,
+                num_episodes=POINTMAZE_EPISODES,
+                episode_steps=POINTMAZE_EPISODE_STEPS,
+                seed=0,
+                workers=2,
+                progress=False,
+            )
+            done.touch()
     return directory
 
 

@@ -3,19 +3,20 @@
 untrained one (the same run's step-0 evaluation) in the real env by a calibrated margin.
 
 Calibration: TINY overrides plus each case's, 4 episodes per task, success averaged over the five
-tasks; each seed trained alone with hiqc.train.train exactly as the test does (the helper below with
-{**overrides, "seed": seed}), on an identically generated dataset; CPU, jax 0.10:
+tasks; each seed trained alone with hiqc.train.train exactly as the test does
+(conftest.untrained_and_trained with {**overrides, "seed": seed}), on an identically generated
+dataset; CPU, jax 0.10:
 
     method  steps  overrides                 untrained (seeds 0/1/2)  trained (seeds 0/1/2)  smallest gain  margin
-    gcbc     4000  -                         0.00 / 0.10 / 0.00       0.50 / 0.45 / 0.60     0.35           0.15
+    gcbc     2000  -                         0.00 / 0.10 / 0.00       0.25 / 0.45 / 0.30     0.25           0.10
     gciql   10000  -                         0.00 / 0.10 / 0.00       0.25 / 0.20 / 0.20     0.10           0.10
     crl      4000  latent_dim 64, alpha 0.3  0.00 / 0.10 / 0.00       0.30 / 0.30 / 0.40     0.20           0.10
-    hiql     6000  lr 1e-3                   0.00 / 0.00 / 0.00       0.40 / 0.40 / 0.35     0.35           0.15
+    hiql     4000  lr 1e-3                   0.00 / 0.00 / 0.00       0.20 / 0.20 / 0.20     0.20           0.10
 
-The same seeds trained together (hiqc.train.train_seeds; equal up to float rounding, which compounds
-over training) ended at 0.40 / 0.40 / 0.40 (gcbc), 0.35 / 0.25 / 0.20 (gciql), 0.30 / 0.30 / 0.40
-(crl) and 0.40 / 0.60 / 0.40 (hiql). The tests run seed 0 alone. A margin of 0.1 is two episodes
-more than the untrained policy's; gciql's is its smallest gain seen, the others have slack.
+A margin of 0.1 is two episodes more than the untrained policy's; gciql's is its smallest gain seen,
+the others have slack. The tests run seed 0 alone. Shorter budgets than these learned too little to
+tell apart from seed noise: gciql after 5000 steps (0.00 / 0.00 / 0.00, also 0.10 / 0.05 / 0.00 at
+lr 1e-3), crl after 3000 (0.20 / 0.25 / 0.05), hiql after 3000 (0.15 / 0.40 / 0.30).
 
 What the budget (under a minute per test on 2 CPU cores) allows, and why the overrides (the figures
 below are from seeds 0/1/2 trained together):
@@ -31,31 +32,17 @@ below are from seeds 0/1/2 trained together):
 - HIQL also learns at the paper's lr 3e-4, more slowly: 0.35 / 0.55 / 0.20 after 10^4 steps.
 """
 
-import json
-
 import pytest
-from conftest import POINTMAZE, TINY
-
-from hiqc.registry import resolve
-from hiqc.train import train
+from conftest import untrained_and_trained
 
 CASES = {
     # method: (gradient steps, extra overrides, required gain in overall success over the untrained policy)
-    "gcbc": (4000, {}, 0.15),
+    "gcbc": (2000, {}, 0.1),
     "gciql": (10000, {}, 0.1),
     # At the paper's pointmaze alpha (0.03) CRL does not learn in the budget (see above).
     "crl": (4000, {"latent_dim": 64, "alpha": 0.3}, 0.1),
-    "hiql": (6000, {"lr": 1e-3}, 0.15),
+    "hiql": (4000, {"lr": 1e-3}, 0.1),
 }
-
-
-def untrained_and_trained(method, steps, overrides, arrays, out_dir):
-    every = {"log_every": steps, "eval_every": steps, "checkpoint_every": steps}
-    config = resolve(method, POINTMAZE, {**TINY, **every, **overrides, "steps": steps, "eval_at_start": True})
-    trained = train(config, out_dir, arrays=arrays, progress=False)["overall"]
-    lines = [json.loads(line) for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
-    untrained = next(line["overall"] for line in lines if line["kind"] == "eval" and line["step"] == 0)
-    return untrained, trained
 
 
 @pytest.mark.slow

@@ -251,11 +251,15 @@ def token_in_env(cluster, monkeypatch):
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    """sweeps/smoke.yaml, reduced (one seed, a smaller dataset, tiny networks, fewer steps), run as the
-    README runs it: a local Ray and the embedded MLflow server. Yields (spec path, sweep, its output)."""
+    """sweeps/smoke.yaml, reduced (two of its methods, one seed, a smaller dataset, tiny networks, fewer
+    steps), run as the README runs it: a local Ray and the embedded MLflow server. Yields (spec path,
+    sweep, its output)."""
     tmp_path = tmp_path_factory.mktemp("smoke")
     smoke = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())
+    # Two trials at a time on the local Ray's two CPUs: the method the report compares against, and HiQC.
+    assert {"gcbc", "hiqc"} <= set(smoke["methods"])
     smoke.update(
+        methods=["gcbc", "hiqc"],
         seeds=[0],
         overrides=TINY_OVERRIDES,
         training=TINY_TRAINING,
@@ -603,205 +607,147 @@ def resumed_steps(output: str, run_key: str) -> list[int]:
     return [int(step) for step in re.findall(rf"\({run_key}\): resuming from its checkpoint at step (\d+)", output)]
 
 
-def test_killed_trial_worker_is_retried_from_its_checkpoint_and_rerun_when_failed(
-    tmp_path, dataset_dir, cluster, mlflow_server, token_in_env
+def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
+    tmp_path, dataset_dir, cluster, token_in_env
 ):
-    """One trial trains two seeds. Its worker is killed twice: the first time Tune retries it
-    (max_failures 1) and both seeds resume from their own checkpoints; the second time the trial fails
-    for good, and `hiqc sweep rerun-failed` finishes both from their last checkpoints. All along, one
-    MLflow run per seed, with its own tags and every step logged once."""
+    """Two trials of two seeds each, one at a time: a short one, then a long one. The long trial's worker
+    is killed; with no retries (max_failures 0) it fails, and `hiqc sweep rerun-failed` resumes both its
+    seeds from their checkpoints. That driver (with its embedded MLflow server) is killed in turn, and
+    `hiqc sweep resume` finishes the trial from a later checkpoint. The short trial is left alone
+    throughout: one MLflow run per seed, its own tags, every step logged once. (Tune's own retry of a
+    killed worker, on another node, is in test_cluster.py.)"""
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
-    training = {**KILLABLE_TRAINING, "steps": 6000}
     spec_path = write_spec(
         tmp_path,
-        "killed-trial",
+        "killed",
         environments=[source],
         seeds=[0, 1],
         seeds_per_trial=2,
-        training=training,
-        max_failures=1,
-    )
-    (trial,) = load_spec(spec_path).trials
-    validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
-    assert "2 runs = 1 method x 1 environment x 1 grid point x 2 seeds, in 1 trial of 2 seeds" in validated.stdout
-    log = tmp_path / "driver.log"
-    with log.open("w") as out:
-        driver = subprocess.Popen(
-            [
-                str(BIN / "hiqc"),
-                "sweep",
-                "run",
-                str(spec_path),
-                "--address",
-                cluster["gcs"],
-                "--tracking-uri",
-                mlflow_server,
-            ],
-            env=cluster["env"],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-
-    def resumed_together() -> list[int]:
-        """The steps both seeds resumed from (the two seeds of a trial resume at the same step)."""
-        first, second = (resumed_steps(log.read_text(), run_spec.key) for run_spec in trial.runs)
-        assert first == second[: len(first)] or second == first[: len(second)], (first, second)
-        return first if len(first) == len(second) else []
-
-    try:
-        # By the second evaluation, Tune holds the checkpoint of step 1000.
-        wait_for(
-            lambda: eval_step_reached(mlflow_server, "killed-trial", 2000),
-            SWEEP_TIMEOUT_S,
-            "the evaluation at step 2000",
-        )
-        first_worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker")
-        os.kill(first_worker, signal.SIGKILL)
-        retried = wait_for(resumed_together, SWEEP_TIMEOUT_S, "the retry")
-        assert 1000 <= retried[0] < training["steps"]
-        wait_for(
-            lambda: eval_step_reached(mlflow_server, "killed-trial", retried[0] + 2000),
-            SWEEP_TIMEOUT_S,
-            "two more evaluations",
-        )
-        os.kill(
-            wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the retried trial's worker"), signal.SIGKILL
-        )
-        assert driver.wait(SWEEP_TIMEOUT_S) == 1, log.read_text()[-6000:]  # its one retry is used up
-    finally:
-        if driver.poll() is None:
-            driver.kill()
-            driver.wait()
-    runs = runs_of(mlflow_server, "killed-trial")
-    assert len(runs) == 2 and all(run.info.status == "FAILED" for run in runs), [run.info for run in runs]
-    assert all(run.data.tags[FAILURE_TAG].startswith("errored: ") for run in runs), [run.data.tags for run in runs]
-
-    result = hiqc(
-        "sweep",
-        "rerun-failed",
-        "killed-trial",
-        "--storage",
-        str(tmp_path / "sweeps"),
-        "--address",
-        cluster["gcs"],
-        "--tracking-uri",
-        mlflow_server,
-        env=cluster["env"],
-    )
-    output = result.stdout + result.stderr
-    assert result.returncode == 0, output[-6000:]
-    reruns = [resumed_steps(output, run_spec.key) for run_spec in trial.runs]
-    assert reruns[0] == reruns[1] and len(reruns[0]) == 1 and retried[0] < reruns[0][0] < training["steps"], reruns
-    by_key = assert_every_run_finished_once(mlflow_server, spec_path)
-    for run_spec in trial.runs:
-        run = by_key[run_spec.key]
-        assert run.info.run_name == run_spec.name == f"gcbc/{POINTMAZE}/s{run_spec.seed}"
-        assert (run.data.tags[SEED_TAG], run.data.tags[RUN_KEY_TAG]) == (str(run_spec.seed), run_spec.key)
-        assert FAILURE_TAG not in run.data.tags
-    status = hiqc("sweep", "status", "killed-trial", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
-    assert status.returncode == 0 and "sweep killed-trial: 2 finished" in status.stdout, status.stdout + status.stderr
-    assert not scratch_dir(trial.key).exists()  # the killed attempts' scratch went with the last attempt
-
-
-def test_killed_driver_resumes_only_the_unfinished_trials(tmp_path, dataset_dir, cluster, token_in_env):
-    """The driver (with its embedded MLflow server) is killed while the second of two trials runs;
-    `hiqc sweep resume` finishes that one from its checkpoint and leaves the first (a short one) alone."""
-    source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
-    spec_path = write_spec(
-        tmp_path,
-        "killed-driver",
-        environments=[source],
         training=KILLABLE_TRAINING,
         grid={"steps": [1000, 6000]},
         max_concurrent_trials=1,
+        max_failures=0,
     )
     sweep = load_spec(spec_path)
-    first, second = sweep.runs
+    short, long = sweep.trials
+    assert [run_spec.config["steps"] for run_spec in (*short.runs, *long.runs)] == [1000, 1000, 6000, 6000]
+    validated = hiqc("sweep", "validate", str(spec_path), env=base_env())
+    assert "4 runs = 1 method x 1 environment x 2 grid points x 2 seeds, in 2 trials of 2 seeds" in validated.stdout
+    storage = str(tmp_path / "sweeps")
     store = f"sqlite:///{sweep.directory / 'mlflow' / 'mlflow.db'}"
-    log = tmp_path / "driver.log"
-    with log.open("w") as out:
-        driver = subprocess.Popen(
-            [str(BIN / "hiqc"), "sweep", "run", str(spec_path), "--address", cluster["gcs"]],
-            env=cluster["env"],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    try:
-        # While the sweep runs, its runs are read through its server (the SQLite file's one writer).
+
+    def start_driver(*command: str, log: Path) -> tuple[subprocess.Popen, str]:
+        """The driver, and the URL of its embedded MLflow server: while the sweep runs, its runs are read
+        through it (the SQLite file's one writer)."""
+        with log.open("w") as out:
+            driver = subprocess.Popen(
+                [str(BIN / "hiqc"), "sweep", *command, "--address", cluster["gcs"]],
+                env=cluster["env"],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
         server = wait_for(
-            lambda: re.search(r"^MLflow: (http://\S+)", log.read_text(), re.MULTILINE),
+            lambda: re.search(r"^MLflow: (http://\S+)", log.read_text(), re.MULTILINE) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "the embedded MLflow server",
-        ).group(1)
-        # One driver per sweep: a second one would run the same trials again at the same time.
-        second_driver = hiqc(
-            "sweep",
-            "resume",
-            "killed-driver",
-            "--storage",
-            str(tmp_path / "sweeps"),
-            "--address",
-            cluster["gcs"],
-            env=cluster["env"],
         )
-        assert second_driver.returncode == 2, second_driver.stdout + second_driver.stderr
-        assert f"is being run by another driver (pid {driver.pid})" in second_driver.stderr
-        # Three evaluations in, Tune's saved experiment state holds a checkpoint of the second trial.
-        wait_for(
-            lambda: eval_step_reached(server, "killed-driver", 3000, second.name),
-            SWEEP_TIMEOUT_S,
-            "the second trial's step 3000",
-        )
-        # Its worker stopped while `hiqc sweep status` reads, so that the run is still running when it does.
-        worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the second trial's worker")
-        os.kill(worker, signal.SIGSTOP)
-        try:
-            live = hiqc("sweep", "status", "killed-driver", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
-        finally:
-            os.kill(worker, signal.SIGCONT)
-        driver.kill()
-        driver.wait()
-    finally:
+        assert driver.poll() is None, log.read_text()[-6000:]
+        return driver, server.group(1)
+
+    def resumed_together(log: Path) -> list[int]:
+        """The steps both seeds of the long trial resumed from (they resume at the same step)."""
+        first, second = (resumed_steps(log.read_text(), run_spec.key) for run_spec in long.runs)
+        assert first == second[: len(first)] or second == first[: len(second)], (first, second)
+        return first if len(first) == len(second) else []
+
+    def stop(driver: subprocess.Popen) -> None:
         if driver.poll() is None:
             driver.kill()
             driver.wait()
+
+    # The long trial's worker killed after its second evaluation (Tune holds the checkpoint of step 1000).
+    first_log = tmp_path / "run.log"
+    driver, server = start_driver("run", str(spec_path), log=first_log)
+    try:
+        # One driver per sweep: a second one would run the same trials again at the same time.
+        second_driver = hiqc(
+            "sweep", "resume", "killed", "--storage", storage, "--address", cluster["gcs"], env=cluster["env"]
+        )
+        assert second_driver.returncode == 2, second_driver.stdout + second_driver.stderr
+        assert f"is being run by another driver (pid {driver.pid})" in second_driver.stderr
+        wait_for(lambda: eval_step_reached(server, "killed", 2000, long.runs[0].name), SWEEP_TIMEOUT_S, "step 2000")
+        os.kill(wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker"), signal.SIGKILL)
+        assert driver.wait(SWEEP_TIMEOUT_S) == 1, first_log.read_text()[-6000:]  # no retries
+    finally:
+        stop(driver)
+    failed = {run.info.run_name: run for run in runs_of(store, "killed")}
+    for run_spec in long.runs:
+        assert failed[run_spec.name].info.status == "FAILED", failed[run_spec.name].info
+        assert failed[run_spec.name].data.tags[FAILURE_TAG].startswith("errored: "), failed[run_spec.name].data.tags
+    short_runs = {run_spec.name: failed[run_spec.name] for run_spec in short.runs}
+    assert all(run.info.status == "FINISHED" for run in short_runs.values())
+    short_histories = {
+        name: steps(store, run.info.run_id, train_metric("total_loss")) for name, run in short_runs.items()
+    }
+
+    # rerun-failed resumes the long trial; its driver is killed two evaluations later, after a
+    # `hiqc sweep status` that reads while the trial's worker is stopped (so that its runs are running).
+    rerun_log = tmp_path / "rerun.log"
+    driver, server = start_driver("rerun-failed", "killed", "--storage", storage, log=rerun_log)
+    try:
+        (rerun,) = wait_for(lambda: resumed_together(rerun_log), SWEEP_TIMEOUT_S, "the rerun")
+        assert 1000 <= rerun < 6000
+        wait_for(
+            lambda: eval_step_reached(server, "killed", rerun + 2000, long.runs[0].name),
+            SWEEP_TIMEOUT_S,
+            "two more evaluations",
+        )
+        worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the rerun trial's worker")
+        os.kill(worker, signal.SIGSTOP)
+        try:
+            live = hiqc("sweep", "status", "killed", "--storage", storage, env=cluster["env"])
+        finally:
+            os.kill(worker, signal.SIGCONT)
+    finally:
+        stop(driver)
     # The embedded server went with its driver.
     wait_for(
         lambda: not processes_mentioning(str(sweep.directory / "mlflow")), 60, "the embedded MLflow server to stop"
     )
-    # While it ran: the second trial's step of its total, its speed and ETA, and the sweep's projection.
+    # While it ran: each seed's step of its total, its speed and ETA, and the sweep's projection.
     assert live.returncode == 0, live.stdout + live.stderr
-    line = next(line for line in live.stdout.splitlines() if second.name in line)
-    assert line.split()[0] == "running" and re.search(rf" \d+/{second.config['steps']} +\d+ +\S+ +", line), live.stdout
-    assert "sweep killed-driver: 1 finished, 1 running, 0 pending, 0 failed; projected finish" in live.stdout, (
-        live.stdout
-    )
-    shown = hiqc("sweep", "status", "killed-driver", "--storage", str(tmp_path / "sweeps"), env=cluster["env"])
-    line = next(line for line in shown.stdout.splitlines() if second.name in line)
-    assert line.split()[:3] == ["interrupted", "(no", "driver)"], shown.stdout
-    before = {run.info.run_name: run for run in runs_of(store, "killed-driver")}
-    assert before[first.name].info.status == "FINISHED" and before[second.name].info.status == "RUNNING"
-    first_history = steps(store, before[first.name].info.run_id, train_metric("total_loss"))
+    for run_spec in long.runs:
+        line = next(line for line in live.stdout.splitlines() if run_spec.name in line)
+        assert line.split()[0] == "running" and re.search(r" \d+/6000 +\d+ +\S+ +", line), live.stdout
+    assert "sweep killed: 2 finished, 2 running, 0 pending, 0 failed; projected finish" in live.stdout, live.stdout
+    shown = hiqc("sweep", "status", "killed", "--storage", storage, env=cluster["env"])
+    for run_spec in long.runs:
+        line = next(line for line in shown.stdout.splitlines() if run_spec.name in line)
+        assert line.split()[:3] == ["interrupted", "(no", "driver)"], shown.stdout
 
-    result = hiqc(
-        "sweep",
-        "resume",
-        "killed-driver",
-        "--storage",
-        str(tmp_path / "sweeps"),
-        "--address",
-        cluster["gcs"],
-        env=cluster["env"],
-    )
+    result = hiqc("sweep", "resume", "killed", "--storage", storage, "--address", cluster["gcs"], env=cluster["env"])
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
-    (resumed,) = resumed_steps(output, second.key)
-    assert 1000 <= resumed < second.config["steps"]
+    resumed = [resumed_steps(output, run_spec.key) for run_spec in long.runs]
+    assert resumed[0] == resumed[1] and len(resumed[0]) == 1 and rerun < resumed[0][0] < 6000, resumed
     # No error from Tune's bookkeeping of the checkpoints the killed driver had deleted.
     assert "ERROR" not in output and "Traceback" not in output, output[-6000:]
-    assert resumed_steps(output, first.key) == []
+    assert all(
+        resumed_steps(first_log.read_text() + rerun_log.read_text() + output, run_spec.key) == []
+        for run_spec in short.runs
+    )
     by_key = assert_every_run_finished_once(store, spec_path)
-    assert by_key[first.key].info.end_time == before[first.name].info.end_time
-    assert steps(store, by_key[first.key].info.run_id, train_metric("total_loss")) == first_history
+    for run_spec in sweep.runs:
+        run = by_key[run_spec.key]
+        assert run.info.run_name == run_spec.name
+        assert (run.data.tags[SEED_TAG], run.data.tags[RUN_KEY_TAG]) == (str(run_spec.seed), run_spec.key)
+        assert FAILURE_TAG not in run.data.tags
+    for run_spec in short.runs:
+        run = by_key[run_spec.key]
+        assert run.info.end_time == short_runs[run_spec.name].info.end_time
+        assert steps(store, run.info.run_id, train_metric("total_loss")) == short_histories[run_spec.name]
+    status = hiqc("sweep", "status", "killed", "--storage", storage, env=cluster["env"])
+    assert status.returncode == 0 and "sweep killed: 4 finished" in status.stdout, status.stdout + status.stderr
     assert processes_mentioning(str(sweep.directory)) == []
-    assert not any(scratch_dir(run_spec.key).exists() for run_spec in sweep.runs)
+    # The killed attempts' scratch went with the last attempt.
+    assert not any(scratch_dir(trial.key).exists() for trial in sweep.trials)

@@ -2,8 +2,9 @@
 seed keeps its own MLflow run, metrics and checkpoint.
 
 The trial's bookkeeping in one process (scripted training standing in for `train_seeds`): a crash and
-its retry from the Tune checkpoint, and a seed that diverges alone. A real two-seed trial whose worker is
-killed and retried on a Ray cluster is in test_sweep_run.py.
+its retry from the Tune checkpoint, and a seed that diverges alone. Real two-seed trials whose
+worker and driver are killed on a Ray cluster are in test_sweep_run.py; Tune's retry of a killed trial
+on a cluster is in test_cluster.py.
 """
 
 from __future__ import annotations
