@@ -589,12 +589,13 @@ def trial_worker_pid(dashboard: str) -> int | None:
     return actors[0].pid if len(actors) == 1 else None
 
 
-def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: str | None = None) -> bool:
-    for run in runs_of(tracking_uri, experiment):
-        if run_name is None or run.info.run_name == run_name:
-            if max(steps(tracking_uri, run.info.run_id, EVAL_OVERALL_METRIC), default=0) >= step:
-                return True
-    return False
+def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: str) -> bool:
+    """Whether the run has logged its evaluation at `step` or a later one."""
+    return any(
+        max(steps(tracking_uri, run.info.run_id, EVAL_OVERALL_METRIC), default=0) >= step
+        for run in runs_of(tracking_uri, experiment)
+        if run.info.run_name == run_name
+    )
 
 
 def scratch_dir(trial_key: str) -> Path:

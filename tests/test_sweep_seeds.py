@@ -14,22 +14,12 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_sweep_run import (  # noqa: F401 (dataset_dir is a fixture)
-    BIN,
-    KILLABLE_TRAINING,
+from test_sweep_run import (
     POINTMAZE,
-    SWEEP_TIMEOUT_S,
-    assert_every_run_finished_once,
-    base_env,
-    dataset_dir,
-    eval_step_reached,
-    hiqc,
-    processes_mentioning,
     resumed_steps,
     runs_of,
     scratch_dir,
     steps,
-    wait_for,
     write_spec,
 )
 
