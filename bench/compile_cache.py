@@ -37,7 +37,7 @@ def trial(method: str, size: str, steps: int, cache_dir: str, env: str, rows: in
     import numpy as np
 
     from hiqc.compilation_cache import enable_compilation_cache
-    from hiqc.data import to_device
+    from hiqc.data.dataset import to_device
     from hiqc.evaluate import Evaluator
     from hiqc.registry import resolve
     from hiqc.train import init_state, make_agent, make_update, make_validation_loss

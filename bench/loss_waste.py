@@ -19,7 +19,7 @@ import jax
 from jax.extend import core as jcore
 
 from bench import common
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.data.sampler import sample_batch
 from hiqc.registry import METHODS, parse_overrides, resolve
 from hiqc.train import init_state, make_agent

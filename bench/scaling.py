@@ -16,7 +16,7 @@ import jax
 
 from bench import common
 from hiqc.compilation_cache import enable_compilation_cache
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.registry import resolve
 from hiqc.train import init_state, init_states, make_agent, make_update
 

@@ -33,7 +33,7 @@ from bench import common
 from bench.host_sampler import host_dataset
 from bench.host_sampler import sample_batch as host_sample_batch
 from hiqc.compilation_cache import enable_compilation_cache
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.registry import METHODS, resolve
 from hiqc.train import gradient_step, init_state, init_states, make_agent, make_update
 

@@ -2,29 +2,24 @@
 
 `resolve(method, dataset_id, overrides)` gives the full config of one run: shared defaults, then the
 method's defaults, then its values for the dataset's domain, then the caller's overrides. Every value is
-type-checked against its default, choices are checked, and the method checks its own constraints; any
-problem is a one-line error naming the key and what is allowed.
+type-checked against its default and range, choices are checked, and so are the orders between keys
+(`AT_MOST`); any problem is a one-line error naming the key and what is allowed. An agent's module (and
+with it JAX) is imported only when a run builds the agent.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from hiqc.agents.base import Agent
-from hiqc.agents.crl import CRL
-from hiqc.agents.dqc import DQC
-from hiqc.agents.gcbc import GCBC
-from hiqc.agents.gciql import GCIQL
-from hiqc.agents.hgcbc import HGCBC
-from hiqc.agents.hgcbcac import HGCBCAC
-from hiqc.agents.hiqc import HiQC
-from hiqc.agents.hiql import HIQL
-from hiqc.agents.qc import QC
 from hiqc.data import DOMAINS, domain_of, validate_dataset_id
 from hiqc.errors import fail
+
+if TYPE_CHECKING:
+    from hiqc.agents.base import Agent
 
 # Settings of every run (the paper's shared table). None means "not set" (any value of the right kind).
 SHARED: dict[str, Any] = {
@@ -139,11 +134,24 @@ RANGES: dict[str, Range] = {
 }
 
 
+# Keys that must not exceed another key, with the reason; checked for every method that has both.
+AT_MOST: tuple[tuple[str, str, str], ...] = (
+    ("chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for"),
+    ("policy_horizon", "critic_horizon", "the policy's chunk is a prefix of the critic's"),
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class Method:
-    agent: type[Agent]
+    agent: str  # "<module>.<class>" under hiqc/agents/
     defaults: dict[str, Any]
     domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
+
+    def agent_class(self) -> type[Agent]:
+        """The agent's class, imported on first use: resolving and checking configs (the sweep driver,
+        `hiqc sweep validate|status`) never imports JAX."""
+        module, name = self.agent.split(".")
+        return getattr(importlib.import_module(f"hiqc.agents.{module}"), name)
 
 
 def per_domain(**columns: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -181,31 +189,31 @@ HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
 
 METHODS: dict[str, Method] = {
-    "gcbc": Method(GCBC, {}, {}),
+    "gcbc": Method("gcbc.GCBC", {}, {}),
     "crl": Method(
-        CRL,
+        "crl.CRL",
         # decisions: CRL future-state positives.
         {"alpha": 0.1, "value_p_cur": 0.0, "value_p_traj": 1.0, "value_p_rand": 0.0, "latent_dim": 512},
         per_domain(alpha=by_domain(0.03, 0.1, 0.1, 3.0, 3.0, 3.0)),
     ),
     "gciql": Method(
-        GCIQL,
+        "gciql.GCIQL",
         {"expectile": 0.9, "alpha": 0.3, "actor_loss": "ddpgbc"},
         per_domain(alpha=by_domain(0.003, 0.3, 0.1, 1.0, 1.0, 1.0)),
     ),
     "hiql": Method(
-        HIQL,
+        "hiql.HIQL",
         {**HIGH_LEVEL, "expectile": 0.7, "low_alpha": 3.0},
         per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
     ),
     "qc": Method(
-        QC,
+        "qc.QC",
         # h = h_a = chunk_size (decisions: QC critic expectile).
         {**Q_CHUNKING, "chunk_size": 5, "critic_expectile": 0.5},
         per_domain(backup_quantile=BACKUP_QUANTILE, q_agg=Q_AGG),
     ),
     "dqc": Method(
-        DQC,
+        "dqc.DQC",
         {**Q_CHUNKING, "critic_horizon": 25, "policy_horizon": 5, "distill_expectile": 0.5},
         per_domain(
             policy_horizon=by_domain(5, 5, 1, 5, 5, 5),
@@ -215,17 +223,17 @@ METHODS: dict[str, Method] = {
         ),
     ),
     "hgcbc": Method(
-        HGCBC,
+        "hgcbc.HGCBC",
         {**HIERARCHY, "hierarchy_reading": "B"},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
     ),
     "hgcbcac": Method(
-        HGCBCAC,
+        "hgcbcac.HGCBCAC",
         {**HIERARCHY, "hierarchy_reading": "B", "chunk_size": 5},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
     ),
     "hiqc": Method(
-        HiQC,
+        "hiqc.HiQC",
         {
             **HIERARCHY,
             "chunk_size": 5,
@@ -332,12 +340,14 @@ def resolve(method: str, dataset_id: str, overrides: dict[str, Any] | None = Non
             )
         config[key] = check_value(key, value, config[key])
     check_common(config)
-    METHODS[method].agent.check_config(config)
     return config
 
 
 def check_common(config: dict[str, Any]) -> None:
-    """The constraints between keys that every method shares (each key's own range is in RANGES)."""
+    """The constraints between keys (each key's own range is in RANGES)."""
+    for small, large, why in AT_MOST:
+        if small in config and large in config and config[small] > config[large]:
+            fail(f"config key {small!r} ({config[small]}) must be <= {large!r} ({config[large]}): {why}")
     for key in ("eval_every", "checkpoint_every"):
         if config[key] % config["log_every"]:
             fail(f"config key {key!r} ({config[key]}) must be a multiple of 'log_every' ({config['log_every']})")

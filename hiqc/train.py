@@ -26,8 +26,8 @@ import optax
 from hiqc.agents.base import Agent
 from hiqc.background_eval import Evaluations
 from hiqc.compilation_cache import enable_compilation_cache
-from hiqc.data import load_arrays, to_device
-from hiqc.data.dataset import Dataset
+from hiqc.data import load_arrays
+from hiqc.data.dataset import Dataset, to_device
 from hiqc.data.sampler import sample_batch
 from hiqc.errors import fail
 from hiqc.runs import Callbacks, SeedGroup, SeedRun, stack_states
@@ -55,7 +55,7 @@ class TrainingDiverged(RuntimeError):
 def make_agent(config: dict, obs_dim: int, action_dim: int) -> Agent:
     from hiqc.registry import METHODS
 
-    return METHODS[config["method"]].agent(config, obs_dim, action_dim)
+    return METHODS[config["method"]].agent_class()(config, obs_dim, action_dim)
 
 
 def make_optimizer(config: dict) -> optax.GradientTransformation:

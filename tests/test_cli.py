@@ -144,3 +144,23 @@ def test_train_end_to_end_prints_success_and_writes_outputs(capsys, tmp_path, po
 def test_exponent_floats_parse_as_numbers(capsys):
     code, out, _ = run(capsys, "config", "--method", "gcbc", "--env", "pointmaze-large-navigate-v0", "--set", "lr=3e-4")
     assert code == 0 and json.loads(out)["lr"] == 3e-4
+
+
+def test_config_and_sweep_commands_start_without_importing_jax(tmp_path):
+    """Resolving configs (`hiqc config`, `hiqc sweep validate|status`, the sweep driver) never imports
+    an agent's module: JAX's import is most of a command's start-up, and a trial imports it anyway."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    smoke = Path(__file__).resolve().parent.parent / "sweeps" / "smoke.yaml"
+    script = (
+        "import sys\n"
+        "from hiqc.cli import main\n"
+        f"codes = (main(['config', '--method', 'hiqc', '--env', 'cube-triple-play-v0']), "
+        f"main(['sweep', 'validate', {str(smoke)!r}]), "
+        f"main(['sweep', 'status', 'nothing-here', '--storage', {str(tmp_path)!r}]))\n"
+        "print(codes, sorted(name for name in ('jax', 'flax', 'optax') if name in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.stdout.splitlines()[-1] == "(0, 0, 2) []", result.stdout[-2000:] + result.stderr[-2000:]

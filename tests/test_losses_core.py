@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import POINTMAZE
 
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.data.sampler import sample_batch
 from hiqc.registry import resolve
 from hiqc.train import make_agent

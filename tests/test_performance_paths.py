@@ -14,7 +14,7 @@ import pytest
 from conftest import POINTMAZE, TINY, small_config
 
 from hiqc.compilation_cache import enable_compilation_cache
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.data.sampler import sample_batch
 from hiqc.evaluate import Evaluator, evaluate_one_at_a_time, per_episode
 from hiqc.registry import METHODS, resolve

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import small_config
 
-from hiqc.data import to_device
+from hiqc.data.dataset import to_device
 from hiqc.schema import train_metric
 from hiqc.train import Callbacks, TrainingDiverged, init_state, make_agent, make_update, train
 

@@ -42,10 +42,6 @@ class Agent(abc.ABC):
         self.nets: dict[str, nn.Module] = self.build_networks()
 
     # ----- what a method defines -----
-    @classmethod
-    def check_config(cls, config: dict) -> None:
-        """Raise a one-line error (hiqc.errors.fail) for values this method cannot run with."""
-
     @abc.abstractmethod
     def build_networks(self) -> dict[str, nn.Module]:
         """The method's Flax modules by name; `params` and `target_params` use the same names."""

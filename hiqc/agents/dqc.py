@@ -9,7 +9,6 @@ h_a actions and best-of-N acting are `QChunking`'s.
 import jax
 import optax
 
-from hiqc.agents.checks import require_at_most
 from hiqc.agents.chunking import QChunking, expectile_bce
 from hiqc.nets import value_ensemble
 
@@ -22,11 +21,6 @@ class DQC(QChunking):
     """
 
     name = "dqc"
-
-    @classmethod
-    def check_config(cls, config):
-        super().check_config(config)
-        require_at_most(config, "policy_horizon", "critic_horizon", "the policy's chunk is a prefix of the critic's")
 
     @property
     def critic_horizon(self):

@@ -14,11 +14,6 @@ class HGCBCAC(HGCBC):
 
     name = "hgcbcac"
 
-    @classmethod
-    def check_config(cls, config):
-        super().check_config(config)
-        cls.check_chunk_size(config)
-
     @property
     def chunk_len(self):
         return self.config["chunk_size"]

@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.base import Agent
-from hiqc.agents.checks import require_at_most
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, GoalRep, awr_weights, gaussian_log_prob, length_normalize, value_ensemble
 
@@ -44,11 +43,6 @@ class Hierarchical(Agent):
     """
 
     target_networks = ("high_value",)
-
-    @staticmethod
-    def check_chunk_size(config):
-        """For the chunked low levels: k <= c."""
-        require_at_most(config, "chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for")
 
     @property
     def chunk_len(self) -> int:

@@ -38,11 +38,6 @@ class HiQC(Hierarchical):
     name = "hiqc"
     target_networks = ("high_value", "low_critic")
 
-    @classmethod
-    def check_config(cls, config):
-        super().check_config(config)
-        cls.check_chunk_size(config)
-
     @property
     def chunk_len(self):
         return self.config["chunk_size"]

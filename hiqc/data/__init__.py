@@ -1,4 +1,5 @@
-"""OGBench datasets: ids, where their files are found, and loading them onto the device."""
+"""OGBench datasets: ids, where their files are found, and reading them (`hiqc.data.dataset` puts them
+on the device; it imports JAX, so this module does not)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ from pathlib import Path
 import numpy as np
 
 from hiqc.data.cache import file_lock
-from hiqc.data.dataset import Dataset, read_npz, to_device
 from hiqc.errors import fail
 
 DOMAINS = ("pointmaze", "antmaze", "humanoidmaze", "cube", "scene", "puzzle")
@@ -116,12 +116,13 @@ def load_arrays(
     dataset_id: str, dataset_dir: str | Path | None = None
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Host arrays (train, val) of a dataset, validated."""
+    from hiqc.data.dataset import read_npz
+
     train, val = find_dataset_files(dataset_id, dataset_dir)
     return read_npz(train), read_npz(val)
 
 
 __all__ = [
-    "Dataset",
     "DOMAINS",
     "domain_of",
     "env_name_of",
@@ -129,6 +130,4 @@ __all__ = [
     "validate_dataset_id",
     "find_dataset_files",
     "load_arrays",
-    "read_npz",
-    "to_device",
 ]
