@@ -20,7 +20,6 @@ forwards it.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import signal
 import socket
@@ -34,13 +33,12 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from hiqc.errors import fail
+from orchestration import lifeline
 
 LOOPBACK = "127.0.0.1"
 AUTH_MODE_ENV = "RAY_AUTH_MODE"
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 MLFLOW_START_TIMEOUT_S = 180.0
-MLFLOW_STOP_TIMEOUT_S = 30.0
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
 # The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
 EMBEDDED_DATABASE = "mlflow.db"
 EMBEDDED_ARTIFACTS = "artifacts"
@@ -162,18 +160,11 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def die_with_parent() -> None:
-    """In the server's process, before exec: its own session (a Ctrl-C to the sweep reaches the driver,
-    which still needs the server to record the runs as KILLED), and SIGTERM when the driver dies, so a
-    killed driver leaves no server behind."""
-    os.setsid()
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 class MlflowServer:
     """An MLflow tracking server over an SQLite file: the one writer to it, which every trial process
-    talks to over HTTP."""
+    talks to over HTTP. It runs under `orchestration.lifeline`, so it ends with the process that started
+    it, however that ends, and in its own session: a Ctrl-C to the sweep reaches only the driver, which
+    still needs the server to record the runs as KILLED."""
 
     def __init__(self, directory: Path):
         self.directory = directory
@@ -188,6 +179,9 @@ class MlflowServer:
         self.directory.mkdir(parents=True, exist_ok=True)
         log = (self.directory / "server.log").open("ab")
         command = [
+            sys.executable,
+            "-m",
+            "orchestration.lifeline",
             sys.executable,
             "-m",
             "mlflow",
@@ -207,7 +201,7 @@ class MlflowServer:
         # The server's background job runner serves MLflow's GenAI features, which a sweep does not use.
         env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
         self.process = subprocess.Popen(
-            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, preexec_fn=die_with_parent
+            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=env, start_new_session=True
         )
         log.close()
 
@@ -231,10 +225,9 @@ class MlflowServer:
     def stop(self) -> None:
         if self.process is None or self.process.poll() is not None:
             return
-        # The server's process group (its own session) holds it and its uvicorn worker.
-        os.killpg(self.process.pid, signal.SIGTERM)
+        self.process.stdin.close()  # the lifeline: the server's process group is stopped
         try:
-            self.process.wait(MLFLOW_STOP_TIMEOUT_S)
+            self.process.wait(lifeline.STOP_TIMEOUT_S + 5)
         except subprocess.TimeoutExpired:
             os.killpg(self.process.pid, signal.SIGKILL)
             self.process.wait()

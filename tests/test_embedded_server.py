@@ -1,0 +1,56 @@
+"""The embedded MLflow server (orchestration.cluster.MlflowServer) ends with the process that started
+it, however that ends: here killed, from a process with many threads as a sweep driver has (Ray's,
+gRPC's, MLflow's). (Stopped by its starter, the sweep tests check that it leaves nothing behind.) A
+parent-death signal, which the server once relied on, arrives once per exiting thread, and `mlflow
+server` deadlocked on the second one in 4 of 6 such kills, so two kills find that 8 times in 9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from orchestration.cluster import server_answers
+
+pytestmark = pytest.mark.slow
+
+STARTER = """
+import os, sys, threading, time
+from pathlib import Path
+from orchestration.cluster import MlflowServer
+for _ in range(300):
+    threading.Thread(target=time.sleep, args=(600,), daemon=True).start()
+server = MlflowServer(Path(sys.argv[1]))
+server.start()
+server.wait_until_ready()
+print(server.url, os.getsid(server.process.pid) != os.getsid(0), flush=True)
+time.sleep(600)
+"""
+
+
+def processes_mentioning(text: str) -> list[int]:
+    found = subprocess.run(["pgrep", "-f", text], capture_output=True, text=True).stdout.split()
+    return [int(pid) for pid in found if int(pid) != os.getpid()]
+
+
+def test_a_killed_multithreaded_starter_leaves_no_server_behind(tmp_path):
+    for attempt in (1, 2):  # one directory: the second start finds the database made
+        starter = subprocess.Popen([sys.executable, "-c", STARTER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+        try:
+            url, own_session = starter.stdout.readline().split()
+            assert server_answers(url)
+            assert own_session == "True"  # a Ctrl-C to the sweep reaches only the driver
+        finally:
+            starter.send_signal(signal.SIGKILL)
+            starter.wait()
+        deadline = time.monotonic() + 60
+        while (left := processes_mentioning(str(tmp_path))) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        for pid in left:  # not to leave them to the rest of the suite
+            os.kill(pid, signal.SIGKILL)
+        assert left == [], f"kill {attempt}: the server's processes {left} outlived their killed starter"
+        assert not server_answers(url)
