@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import re
 import signal
 import tempfile
 from collections.abc import Iterator
@@ -341,7 +342,14 @@ def drive(
 
 
 def error_reason(error: BaseException) -> str:
-    """One line for a trial's final Tune error: the exception line of a remote traceback, or the first."""
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    """One line for a trial's final Tune error: the exception line of a remote traceback; for a worker
+    process that died (killed, out of memory), Ray's first line and the worker's exit type, without
+    Ray's paragraph of possible causes; otherwise the last line."""
+    text = str(error)
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
     exception_lines = [line for line in lines if line.split(":", 1)[0].split(".")[-1].endswith(("Error", "Exception"))]
-    return (exception_lines or lines or [type(error).__name__])[-1]
+    if exception_lines:
+        return exception_lines[-1]
+    if died := re.search(r"Worker exit type: (\w+)", text):
+        return f"{lines[0]} (worker exit type {died.group(1)})"
+    return (lines or [type(error).__name__])[-1]

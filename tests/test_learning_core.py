@@ -10,13 +10,15 @@ dataset; CPU, jax 0.10:
     method  steps  overrides                 untrained (seeds 0/1/2)  trained (seeds 0/1/2)  smallest gain  margin
     gcbc     2000  -                         0.00 / 0.10 / 0.00       0.25 / 0.45 / 0.30     0.25           0.10
     gciql   10000  -                         0.00 / 0.10 / 0.00       0.25 / 0.20 / 0.20     0.10           0.10
-    crl      4000  latent_dim 64, alpha 0.3  0.00 / 0.10 / 0.00       0.30 / 0.30 / 0.40     0.20           0.10
+    crl      2000  latent_dim 64, alpha 0.3, 0.00 / 0.10 / 0.00       0.40 / 0.25 / 0.30     0.15           0.10
+                  lr 1e-3
     hiql     4000  lr 1e-3                   0.00 / 0.00 / 0.00       0.20 / 0.20 / 0.20     0.20           0.10
 
 A margin of 0.1 is two episodes more than the untrained policy's; gciql's is its smallest gain seen,
 the others have slack. The tests run seed 0 alone. Shorter budgets than these learned too little to
 tell apart from seed noise: gciql after 5000 steps (0.00 / 0.00 / 0.00, also 0.10 / 0.05 / 0.00 at
-lr 1e-3), crl after 3000 (0.20 / 0.25 / 0.05), hiql after 3000 (0.15 / 0.40 / 0.30).
+lr 1e-3), hiql after 3000 (0.15 / 0.40 / 0.30). CRL at the paper's lr is as noisy: 0.15 / 0.40 / 0.30
+after 2000 steps, 0.20 / 0.25 / 0.05 after 3000.
 
 What the budget (under a minute per test on 2 CPU cores) allows, and why the overrides (the figures
 below are from seeds 0/1/2 trained together):
@@ -27,7 +29,8 @@ below are from seeds 0/1/2 trained together):
   0.00 / 0.25 / 0.50 after 2 x 10^4 (latent 64); its contrastive critic separates future from random
   goals slowly with tiny networks (categorical accuracy 3.6% over 256 goals after 2 x 10^4 steps).
   With alpha 0.3 the BC term carries part of the learning, yet the critic still steers: with its
-  labels inverted (a critic that prefers other rows' goals) the same runs end at 0.00 / 0.00 / 0.00.
+  labels inverted (a critic that prefers other rows' goals) the same runs end at 0.00 / 0.00 / 0.00
+  (2000 steps at lr 1e-3, as the test trains; also at 4000 steps at the paper's lr).
   latent_dim 64 instead of 512 keeps the B x B logit matrix cheap.
 - HIQL also learns at the paper's lr 3e-4, more slowly: 0.35 / 0.55 / 0.20 after 10^4 steps.
 """
@@ -40,7 +43,7 @@ CASES = {
     "gcbc": (2000, {}, 0.1),
     "gciql": (10000, {}, 0.1),
     # At the paper's pointmaze alpha (0.03) CRL does not learn in the budget (see above).
-    "crl": (4000, {"latent_dim": 64, "alpha": 0.3}, 0.1),
+    "crl": (2000, {"latent_dim": 64, "alpha": 0.3, "lr": 1e-3}, 0.1),
     "hiql": (4000, {"lr": 1e-3}, 0.1),
 }
 

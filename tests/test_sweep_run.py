@@ -684,7 +684,9 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
     failed = {run.info.run_name: run for run in runs_of(store, "killed")}
     for run_spec in long.runs:
         assert failed[run_spec.name].info.status == "FAILED", failed[run_spec.name].info
-        assert failed[run_spec.name].data.tags[FAILURE_TAG].startswith("errored: "), failed[run_spec.name].data.tags
+        # Ray's first line and the worker's exit type, not its paragraph of possible causes.
+        reason = failed[run_spec.name].data.tags[FAILURE_TAG]
+        assert re.fullmatch(r"errored: [^()]{10,100} \(worker exit type SYSTEM_ERROR\)", reason), reason
     short_runs = {run_spec.name: failed[run_spec.name] for run_spec in short.runs}
     assert all(run.info.status == "FINISHED" for run in short_runs.values())
     short_histories = {
