@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -27,30 +28,39 @@ for _ in range(300):
 server = MlflowServer(Path(sys.argv[1]))
 server.start()
 server.wait_until_ready()
-print(server.url, os.getsid(server.process.pid) != os.getsid(0), flush=True)
+print(server.url, os.getpgid(server.process.pid), os.getsid(server.process.pid) != os.getsid(0), flush=True)
 time.sleep(600)
 """
 
 
-def processes_mentioning(text: str) -> list[int]:
-    found = subprocess.run(["pgrep", "-f", text], capture_output=True, text=True).stdout.split()
-    return [int(pid) for pid in found if int(pid) != os.getpid()]
+def live_members(group: int) -> list[int]:
+    """The processes of a process group that have not exited (zombies waiting for a reaper excluded)."""
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended while listed
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            members.append(int(stat.parent.name))
+    return members
 
 
 def test_a_killed_multithreaded_starter_leaves_no_server_behind(tmp_path):
     for attempt in (1, 2):  # one directory: the second start finds the database made
         starter = subprocess.Popen([sys.executable, "-c", STARTER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
         try:
-            url, own_session = starter.stdout.readline().split()
+            url, group, own_session = starter.stdout.readline().split()
             assert server_answers(url)
             assert own_session == "True"  # a Ctrl-C to the sweep reaches only the driver
         finally:
             starter.send_signal(signal.SIGKILL)
             starter.wait()
+        # The server's process group: `mlflow server` and the uvicorn process it starts.
         deadline = time.monotonic() + 60
-        while (left := processes_mentioning(str(tmp_path))) and time.monotonic() < deadline:
+        while (left := live_members(int(group))) and time.monotonic() < deadline:
             time.sleep(0.2)
-        for pid in left:  # not to leave them to the rest of the suite
-            os.kill(pid, signal.SIGKILL)
+        if left:  # not to leave them to the rest of the suite
+            os.killpg(int(group), signal.SIGKILL)
         assert left == [], f"kill {attempt}: the server's processes {left} outlived their killed starter"
         assert not server_answers(url)
