@@ -1,6 +1,9 @@
 """The `hiqc` command: resolved configs, and bad input as one line with exit status 2, nothing written."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,10 +152,6 @@ def test_exponent_floats_parse_as_numbers(capsys):
 def test_config_and_sweep_commands_start_without_importing_jax(tmp_path):
     """Resolving configs (`hiqc config`, `hiqc sweep validate|status`, the sweep driver) never imports
     an agent's module: JAX's import is most of a command's start-up, and a trial imports it anyway."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     smoke = Path(__file__).resolve().parent.parent / "sweeps" / "smoke.yaml"
     script = (
         "import sys\n"
