@@ -1,8 +1,9 @@
 """Compile once: the first-call time of a second identical trial (a fresh process) against the first,
 with JAX's persistent compilation cache on (`hiqc.compilation_cache.enable_compilation_cache`, which `train`
 calls). Each trial is a fresh Python process that builds the agent and the device dataset and then
-times the first and second call of what a trial compiles: the fused update, the validation loss and
-the evaluation policy. The first call's excess over the second is compilation (plus tracing, which the
+times the initialization of its train state (eager ops, each a small executable of its own) and the
+first and second call of what a trial compiles: the fused update, the validation loss and the
+evaluation policy. The first call's excess over the second is compilation (plus tracing, which the
 cache cannot skip).
 
     python -m bench.compile_cache                                    # hiql and hiqc, small size
@@ -54,8 +55,8 @@ def trial(method: str, size: str, steps: int, cache_dir: str, env: str, rows: in
     evaluator = Evaluator(agent, env, 1)
     observations = np.zeros((8, dims[0]), np.float32)
     keys = evaluator.keys(jax.random.PRNGKey(0), np.arange(8), np.zeros(8, np.int32))
-    state = init_state(agent, 0)
-    result = {"setup_s": imported}
+    init_s, state = timed(init_state, agent, 0)  # eager ops, one small executable each
+    result = {"setup_s": imported, "init_s": init_s}
     for call in ("first", "second"):
         seconds, (state, metrics) = timed(update, state, data)
         result[f"update_{call}_s"] = seconds
@@ -103,6 +104,8 @@ def main(argv=None) -> None:
         row = {
             "method": method,
             "size": args.size,
+            "trial1_init_s": first["init_s"],
+            "trial2_init_s": second["init_s"],
             "trial1_first_call_s": first["first_s"],
             "trial2_first_call_s": second["first_s"],
             "steady_call_s": (first["second_s"] + second["second_s"]) / 2,
@@ -125,6 +128,8 @@ def main(argv=None) -> None:
         [
             ("method", "method", ""),
             ("size", "size", ""),
+            ("trial1_init_s", "trial 1 init s", ".1f"),
+            ("trial2_init_s", "trial 2 init s", ".1f"),
             ("trial1_first_call_s", "trial 1 first call s", ".1f"),
             ("trial2_first_call_s", "trial 2 first call s", ".1f"),
             ("steady_call_s", "steady call s", ".2f"),

@@ -238,6 +238,45 @@ def test_compilation_cache_directory_and_switch(tmp_path, monkeypatch):
         jax.config.update("jax_compilation_cache_dir", previous)
 
 
+INIT_IN_A_FRESH_PROCESS = """
+import json, sys
+import jax
+from jax import monitoring
+from hiqc.compilation_cache import enable_compilation_cache
+from hiqc.registry import resolve
+from hiqc.train import init_state, make_agent
+
+events = {"hits": 0, "misses": 0}
+
+
+def count(name, **_):
+    if name in ("/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"):
+        events[name.rsplit("_", 1)[-1]] += 1
+
+
+monitoring.register_event_listener(count)
+enable_compilation_cache(sys.argv[1])
+config = resolve("gcbc", "pointmaze-medium-navigate-v0", {"hidden_dims": [32, 32]})
+jax.block_until_ready(init_state(make_agent(config, 2, 2), 0))
+print(json.dumps(events))
+"""
+
+
+def test_a_second_process_loads_the_eager_initialization_from_the_cache(tmp_path):
+    """Initializing a train state runs its ops eagerly, each a small executable of its own, quicker to
+    compile than JAX's default threshold: the cache keeps them, so a trial after the first on a node
+    compiles none of them."""
+    import subprocess
+
+    def init_once() -> dict:
+        command = [sys.executable, "-c", INIT_IN_A_FRESH_PROCESS, str(tmp_path / "cache")]
+        return json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
+
+    first, second = init_once(), init_once()
+    assert first["hits"] == 0 and first["misses"] > 20, first
+    assert second == {"hits": first["misses"], "misses": 0}, (first, second)
+
+
 def test_background_evaluation_records_the_same_results_in_order(tmp_path, pointmaze_arrays):
     config = small_config(steps=80)
     evals = []
