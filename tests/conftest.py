@@ -1,5 +1,6 @@
 """Shared fixtures: a small pointmaze-medium-navigate dataset generated offline with the package's
-scripted oracle (once per test session), and tiny-network config overrides for learning tests."""
+scripted oracle (once per test session), tiny-network config overrides for learning tests, and JAX's
+persistent compilation cache in every test process."""
 
 from __future__ import annotations
 
@@ -60,6 +61,16 @@ def untrained_and_trained(method, steps, overrides, arrays, out_dir):
     lines = [json.loads(line) for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
     evals = {line["step"]: line["overall"] for line in lines if line["kind"] == "eval"}
     return evals[0], evals[steps]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache():
+    """Each test process compiles through JAX's persistent compilation cache from its first program on,
+    as every `train` call turns it on: a later run of the suite loads what an earlier one compiled, the
+    eager ops of the tests that never train included, whichever test a process happens to run first."""
+    from hiqc.compilation_cache import enable_compilation_cache
+
+    enable_compilation_cache()
 
 
 @pytest.fixture(scope="session")
