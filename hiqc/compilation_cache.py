@@ -29,7 +29,8 @@ def enable_compilation_cache(directory: str | Path | None = None) -> Path | None
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Every executable, however quick to compile. JAX's default threshold (1 s) would skip the policy,
     # validation and sampler executables (a few hundred milliseconds each), and any threshold skips the
-    # ops that run eagerly one at a time: initializing a train state compiles about 200 of them (60 ms
-    # each, 11 s of a HiQC trial's start on a CPU core), which the next trial on the node then loads.
+    # ops that run eagerly one at a time: initializing a HiQC train state compiles over a hundred of them
+    # (tens to hundreds of ms each, 10-13 s of a trial's start on a CPU core), which the next trial on
+    # the node then loads.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path

@@ -264,7 +264,7 @@ print(json.dumps(events))
 
 def test_a_second_process_loads_the_eager_initialization_from_the_cache(tmp_path):
     """Initializing a train state runs its ops eagerly, each a small executable of its own, quicker to
-    compile than JAX's default threshold: the cache keeps them, so a trial after the first on a node
+    compile than any threshold but zero: the cache keeps them, so a trial after the first on a node
     compiles none of them."""
     import subprocess
 
