@@ -40,6 +40,9 @@ from orchestration.tracking import (
 )
 from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
 
+# Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
+# resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
+# a driver killed without warning leaves each trial at most one checkpoint behind its newest.
 CHECKPOINTS_KEPT = 2
 GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
 

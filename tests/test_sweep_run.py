@@ -40,6 +40,7 @@ from hiqc.schema import (
     task_result,
     train_metric,
 )
+from orchestration.driver import CHECKPOINTS_KEPT
 from orchestration.sweep import load_spec
 
 pytestmark = pytest.mark.slow
@@ -603,6 +604,12 @@ def scratch_dir(trial_key: str) -> Path:
     return Path(tempfile.gettempdir()) / "hiqc-trials" / trial_key
 
 
+def checkpointed_steps(driver_log: Path, trial_name: str) -> list[int]:
+    """The steps of the trial's checkpoints the driver registered (its event log), in order."""
+    line = rf"^\S+ checkpointed +{re.escape(trial_name)}  step (\d+)$"
+    return [int(step) for step in re.findall(line, driver_log.read_text(), re.MULTILINE)]
+
+
 def resumed_steps(output: str, run_key: str) -> list[int]:
     """The steps a run said it resumed from, in order."""
     return [int(step) for step in re.findall(rf"\({run_key}\): resuming from its checkpoint at step (\d+)", output)]
@@ -693,17 +700,23 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
         name: steps(store, run.info.run_id, train_metric("total_loss")) for name, run in short_runs.items()
     }
 
-    # rerun-failed resumes the long trial; its driver is killed two evaluations later, after a
-    # `hiqc sweep status` that reads while the trial's worker is stopped (so that its runs are running).
+    # rerun-failed resumes the long trial; its driver is killed once the trial has checkpointed
+    # CHECKPOINTS_KEPT times more, after a `hiqc sweep status` that reads while the trial's worker is
+    # stopped (so that its runs are running). Tune saves its experiment state at the end of the step
+    # that registers a trial's CHECKPOINTS_KEPT-th checkpoint since the last save, if not earlier (it
+    # also saves every 10 s or more), so the killed driver's state holds a checkpoint after the rerun's.
     rerun_log = tmp_path / "rerun.log"
-    driver, server = start_driver("rerun-failed", "killed", "--storage", storage, log=rerun_log)
+    driver, _ = start_driver("rerun-failed", "killed", "--storage", storage, log=rerun_log)
     try:
         (rerun,) = wait_for(lambda: resumed_together(rerun_log), SWEEP_TIMEOUT_S, "the rerun")
         assert 1000 <= rerun < 6000
+        checkpoint_every = KILLABLE_TRAINING["checkpoint_every"]
         wait_for(
-            lambda: eval_step_reached(server, "killed", rerun + 2000, long.runs[0].name),
+            lambda: (
+                max(checkpointed_steps(rerun_log, long.name), default=0) >= rerun + CHECKPOINTS_KEPT * checkpoint_every
+            ),
             SWEEP_TIMEOUT_S,
-            "two more evaluations",
+            f"{CHECKPOINTS_KEPT} more checkpoints",
         )
         worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the rerun trial's worker")
         os.kill(worker, signal.SIGSTOP)
