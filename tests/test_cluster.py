@@ -11,59 +11,45 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import shlex
 import shutil
 import signal
 import subprocess
-import tempfile
 from pathlib import Path
 
 import pytest
 import yaml
-from cluster_services import ObjectStore, Postgres, TrackingServer, postgres_bin
 from test_sweep_run import (
-    BIN,
     CLUSTER_TOKEN,
     POINTMAZE,
     SWEEP_TIMEOUT_S,
     TINY_OVERRIDES,
-    RayNode,
-    base_env,
-    free_port,
     hiqc,
     resumed_steps,
     runs_of,
     steps,
-    trial_worker_pid,
-    wait_for,
 )
 
+from bench.local_cluster import (
+    BIN,
+    IsolatedCluster,
+    ObjectStore,
+    Postgres,
+    TrackingServer,
+    backend_runs,
+    base_env,
+    free_port,
+    isolation_problem,
+    postgres_bin,
+    trial_worker_pid,
+    wait_until,
+)
 from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
 from orchestration.sweep import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
 STITCH = "pointmaze-medium-stitch-v0"
 ISOLATED = "isolated_node"
-HOME_CACHES = (Path("~/.ogbench").expanduser(), Path("~/.cache/hiqc").expanduser())
 KILLABLE = {"steps": 3000, "log_every": 250, "eval_every": 1000, "eval_episodes": 1, "checkpoint_every": 1000}
-
-
-def isolation_problem() -> str | None:
-    """Why a process cannot get its own mounts here, or None."""
-    if shutil.which("unshare") is None or os.geteuid() != 0:
-        return "needs root and unshare(1) for a worker node with its own mount namespace"
-    probe = tempfile.mkdtemp()
-    try:
-        done = subprocess.run(
-            ["unshare", "--mount", "--propagation", "private", "--", "mount", "-t", "tmpfs", "tmpfs", probe],
-            capture_output=True,
-            text=True,
-        )
-    finally:
-        os.rmdir(probe)
-    return (
-        None if done.returncode == 0 else f"unshare --mount / mount -t tmpfs not permitted here: {done.stderr.strip()}"
-    )
 
 
 def spec_text(name: str, **fields) -> str:
@@ -119,50 +105,25 @@ def isolated_cluster(tmp_path_factory, services_starting):
     none of the test's files: tmpfs covers pytest's whole temporary root and the home caches there."""
     if (problem := isolation_problem()) is not None:
         pytest.skip(problem)
-    for cache in HOME_CACHES:
-        cache.mkdir(parents=True, exist_ok=True)
-    hidden = [tmp_path_factory.getbasetemp(), *HOME_CACHES]
-    mounts = " && ".join(f"mount -t tmpfs tmpfs {shlex.quote(str(path))}" for path in hidden)
-    launcher = ("unshare", "--mount", "--propagation", "private", "--", "sh", "-c", f'{mounts} && exec "$@"', "sh")
-    logs = tmp_path_factory.mktemp("isolated-ray-logs")
-    token = CLUSTER_TOKEN
-    env = base_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token, **services_starting["store"].env)
-    gcs_port, dashboard_port = free_port(), free_port()
-    # (Its client server on a free port too: other Ray heads may run on this machine.)
-    head = RayNode(
-        [
-            "--head",
-            f"--port={gcs_port}",
-            "--dashboard-host=127.0.0.1",
-            f"--dashboard-port={dashboard_port}",
-            f"--ray-client-server-port={free_port()}",
-        ],
-        env,
-        logs / "head.log",
+    cluster = IsolatedCluster(
+        services_starting["store"].env,
+        CLUSTER_TOKEN,
+        tmp_path_factory.mktemp("isolated-ray-logs"),
+        hidden=[tmp_path_factory.getbasetemp()],
+        isolated=ISOLATED,
     )
-    try:
-        worker = RayNode(
-            [f"--address=127.0.0.1:{gcs_port}", "--num-gpus=1", f"--resources={json.dumps({ISOLATED: 1})}"],
-            env,
-            logs / "worker.log",
-            launcher=launcher,
-        )
-    except BaseException:
-        head.stop()
-        raise
     # The driver's scratch (a generated dataset before its upload) is hidden from the worker too.
     driver_tmp = tmp_path_factory.mktemp("driver-tmp")
     try:
         yield {
-            "gcs": f"127.0.0.1:{gcs_port}",
-            "dashboard": f"http://127.0.0.1:{dashboard_port}",
-            "token": token,
-            "env": {**env, "TMPDIR": str(driver_tmp)},
+            "gcs": cluster.gcs,
+            "dashboard": cluster.dashboard,
+            "token": cluster.token,
+            "env": {**cluster.env, "TMPDIR": str(driver_tmp)},
             "hidden": tmp_path_factory.getbasetemp(),
         }
     finally:
-        worker.stop()
-        head.stop()
+        cluster.stop()
 
 
 @pytest.fixture(scope="module")
@@ -178,29 +139,6 @@ def head_only_stitch(tmp_path_factory) -> Path:
 def trained_past(tracking_uri: str, run_name: str, step: int) -> bool:
     runs = [run for run in runs_of(tracking_uri, "isolated") if run.info.run_name == run_name]
     return bool(runs) and max(steps(tracking_uri, runs[0].info.run_id, STEPS_PER_SECOND_METRIC), default=0) > step
-
-
-def backend_runs(postgres: Postgres, experiment: str) -> dict[str, list[str]]:
-    """Run ids by run key, read straight from the PostgreSQL backend store."""
-    import sqlalchemy
-
-    engine = sqlalchemy.create_engine(
-        postgres.uri.replace("postgresql://", "postgresql+psycopg://"), connect_args={"password": postgres.password}
-    )
-    query = sqlalchemy.text(
-        "SELECT tags.value, runs.run_uuid FROM runs JOIN tags ON tags.run_uuid = runs.run_uuid "
-        "JOIN experiments ON experiments.experiment_id = runs.experiment_id "
-        "WHERE tags.key = :key AND experiments.name = :name"
-    )
-    try:
-        with engine.connect() as connection:
-            rows = connection.execute(query, {"key": RUN_KEY_TAG, "name": experiment}).all()
-    finally:
-        engine.dispose()
-    found: dict[str, list[str]] = {}
-    for key, run_id in rows:
-        found.setdefault(key, []).append(run_id)
-    return found
 
 
 def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, services, head_only_stitch, monkeypatch):
@@ -239,15 +177,15 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
         )
     try:
         # The trial's worker, found before the moment to kill it comes.
-        wait_for(
+        wait_until(
             lambda: trained_past(tracking.url, fetched.name, 0) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "the trial's first steps",
         )
-        worker = wait_for(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
+        worker = wait_until(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
         # Training past step 1000 means the checkpoint of step 1000 is in the object store (Tune uploads it
         # while the trial waits).
-        wait_for(
+        wait_until(
             lambda: trained_past(tracking.url, fetched.name, 1000) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "training past step 1000",
@@ -268,7 +206,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
-    assert {key: len(ids) for key, ids in backend_runs(postgres, "isolated").items()} == {
+    assert {key: len(ids) for key, ids in backend_runs(postgres, "isolated", RUN_KEY_TAG).items()} == {
         fetched.key: 1,
         missing.key: 1,
     }

@@ -14,18 +14,16 @@ import json
 import os
 import re
 import secrets
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
 import yaml
 
+from bench.local_cluster import BIN, RayNode, base_env, free_port, trial_worker_pid, wait_until
 from hiqc.schema import (
     EVAL_OVERALL_METRIC,
     FAILURE_TAG,
@@ -45,7 +43,6 @@ from orchestration.sweep import load_spec
 
 pytestmark = pytest.mark.slow
 
-BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parent.parent
 POINTMAZE = "pointmaze-medium-navigate-v0"
 TINY_OVERRIDES = {"hidden_dims": [32, 32], "batch_size": 64}
@@ -56,19 +53,6 @@ SWEEP_TIMEOUT_S = 400
 # One token for every test cluster of the session: Ray keeps the first token a process loads, so an
 # in-process client of a later cluster with another token would be refused.
 CLUSTER_TOKEN = secrets.token_hex(32)
-NODE_START_TIMEOUT_S = 120
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def base_env(**extra: str) -> dict[str, str]:
-    env = {key: value for key, value in os.environ.items() if not key.startswith("RAY_")}
-    env.update(JAX_PLATFORMS="cpu", PATH=f"{BIN}{os.pathsep}{env.get('PATH', '')}", **extra)
-    return env
 
 
 def write_spec(directory: Path, name: str, **fields) -> Path:
@@ -88,16 +72,6 @@ def write_spec(directory: Path, name: str, **fields) -> Path:
 
 def hiqc(*args: str, env: dict, timeout: float = SWEEP_TIMEOUT_S) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / "hiqc"), *args], env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def wait_for(condition, timeout: float, what: str, interval: float = 0.5):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def processes_mentioning(text: str) -> list[int]:
@@ -150,53 +124,6 @@ def dataset_dir(tmp_path_factory) -> Path:
     directory = tmp_path_factory.mktemp("sweep-data")
     generate(POINTMAZE, directory, num_episodes=20, episode_steps=200, seed=0, workers=2, progress=False)
     return directory
-
-
-class RayNode:
-    """One `ray start --block` process: stopping it (SIGTERM to its pid) stops the node's processes."""
-
-    def __init__(self, args: list[str], env: dict, log: Path, launcher: tuple[str, ...] = ()):
-        """`launcher`: a command that execs the `ray start` command line appended to it."""
-        self.temp_dir = tempfile.mkdtemp(prefix="hiqc-ray-", dir="/tmp")  # short: Ray's socket paths live in it
-        self.log = log
-        with log.open("w") as out:
-            self.process = subprocess.Popen(
-                [
-                    *launcher,
-                    str(BIN / "ray"),
-                    "start",
-                    *args,
-                    "--temp-dir",
-                    self.temp_dir,
-                    "--node-ip-address=127.0.0.1",
-                    "--num-cpus=1",
-                    "--disable-usage-stats",
-                    "--block",
-                    # Two nodes on one machine: each node's agents on their own ports.
-                    f"--dashboard-agent-listen-port={free_port()}",
-                    f"--dashboard-agent-grpc-port={free_port()}",
-                    f"--runtime-env-agent-port={free_port()}",
-                    f"--metrics-export-port={free_port()}",
-                ],
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        wait_for(
-            lambda: "Ray runtime started" in log.read_text() or self.process.poll() is not None,
-            NODE_START_TIMEOUT_S,
-            f"the Ray node of {log.name}",
-        )
-        assert self.process.poll() is None, log.read_text()[-3000:]
-
-    def stop(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(90)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
-        shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -560,7 +487,7 @@ def test_submitted_sweep_runs_as_a_ray_job(tmp_path, dataset_dir, cluster, mlflo
     job_id = result.stdout.splitlines()[0]
     client = JobSubmissionClient(cluster["dashboard"])
     final = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}
-    status = wait_for(lambda: (s := client.get_job_status(job_id)) in final and s, SWEEP_TIMEOUT_S, f"job {job_id}")
+    status = wait_until(lambda: (s := client.get_job_status(job_id)) in final and s, SWEEP_TIMEOUT_S, f"job {job_id}")
     logs = client.get_job_logs(job_id)
     assert status == JobStatus.SUCCEEDED, logs[-6000:]
     assert cluster["token"] not in logs
@@ -578,16 +505,6 @@ def test_submitted_sweep_runs_as_a_ray_job(tmp_path, dataset_dir, cluster, mlflo
     )
     assert f"job {job_id} at {cluster['dashboard']}: SUCCEEDED" in shown.stdout, shown.stdout + shown.stderr
     assert "sweep submitted: 1 finished" in shown.stdout
-
-
-def trial_worker_pid(dashboard: str) -> int | None:
-    """The process of the one live Tune trial on the cluster."""
-    from ray.util.state import list_actors
-
-    actors = list_actors(
-        address=dashboard, filters=[("state", "=", "ALIVE"), ("class_name", "=", "ImplicitFunc")], detail=True
-    )
-    return actors[0].pid if len(actors) == 1 else None
 
 
 def eval_step_reached(tracking_uri: str, experiment: str, step: int, run_name: str) -> bool:
@@ -654,7 +571,7 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
                 stdout=out,
                 stderr=subprocess.STDOUT,
             )
-        server = wait_for(
+        server = wait_until(
             lambda: re.search(r"^MLflow: (http://\S+)", log.read_text(), re.MULTILINE) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "the embedded MLflow server",
@@ -683,8 +600,8 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
         )
         assert second_driver.returncode == 2, second_driver.stdout + second_driver.stderr
         assert f"is being run by another driver (pid {driver.pid})" in second_driver.stderr
-        wait_for(lambda: eval_step_reached(server, "killed", 2000, long.runs[0].name), SWEEP_TIMEOUT_S, "step 2000")
-        os.kill(wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker"), signal.SIGKILL)
+        wait_until(lambda: eval_step_reached(server, "killed", 2000, long.runs[0].name), SWEEP_TIMEOUT_S, "step 2000")
+        os.kill(wait_until(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the trial's worker"), signal.SIGKILL)
         assert driver.wait(SWEEP_TIMEOUT_S) == 1, first_log.read_text()[-6000:]  # no retries
     finally:
         stop(driver)
@@ -708,17 +625,17 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
     rerun_log = tmp_path / "rerun.log"
     driver, _ = start_driver("rerun-failed", "killed", "--storage", storage, log=rerun_log)
     try:
-        (rerun,) = wait_for(lambda: resumed_together(rerun_log), SWEEP_TIMEOUT_S, "the rerun")
+        (rerun,) = wait_until(lambda: resumed_together(rerun_log), SWEEP_TIMEOUT_S, "the rerun")
         assert 1000 <= rerun < 6000
         checkpoint_every = KILLABLE_TRAINING["checkpoint_every"]
-        wait_for(
+        wait_until(
             lambda: (
                 max(checkpointed_steps(rerun_log, long.name), default=0) >= rerun + CHECKPOINTS_KEPT * checkpoint_every
             ),
             SWEEP_TIMEOUT_S,
             f"{CHECKPOINTS_KEPT} more checkpoints",
         )
-        worker = wait_for(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the rerun trial's worker")
+        worker = wait_until(lambda: trial_worker_pid(cluster["dashboard"]), 60, "the rerun trial's worker")
         os.kill(worker, signal.SIGSTOP)
         try:
             live = hiqc("sweep", "status", "killed", "--storage", storage, env=cluster["env"])
@@ -727,7 +644,7 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
     finally:
         stop(driver)
     # The embedded server went with its driver.
-    wait_for(
+    wait_until(
         lambda: not processes_mentioning(str(sweep.directory / "mlflow")), 60, "the embedded MLflow server to stop"
     )
     # While it ran: each seed's step of its total, its speed and ETA, and the sweep's projection.
