@@ -15,8 +15,10 @@ node's OGBench cache, also under a lock.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -132,6 +134,22 @@ def on_this_node(dataset_dir: str | None) -> str | None:
                 print(f"fetched {location / name} into {local}", flush=True)
     except HiqcError as err:
         fail(f"dataset {location}: cannot be fetched into {local}: {err}")
-    except (OSError, ValueError) as err:
+    except OSError as err:
+        fail(f"dataset {location}: cannot be fetched into {local}: {file_error_reason(err, local)}")
+    except ValueError as err:
         fail(f"dataset {location}: cannot be fetched into {local}: {type(err).__name__}: {err}")
     return str(local)
+
+
+def file_error_reason(err: OSError, directory: Path) -> str:
+    """One reason for a failed fetch into `directory`: for an error of the node's filesystem, the system's
+    words for its number (pyarrow's message says it twice: "[Errno 28] Error writing bytes to file.
+    Detail: [errno 28] No space left on device") and, when that filesystem is full, its free space; an
+    error of the store (which has no number) as it was raised."""
+    if err.errno is None:
+        return f"{type(err).__name__}: {err}"
+    reason = os.strerror(err.errno) + (f": {err.filename}" if err.filename else "")
+    if err.errno == errno.ENOSPC:
+        existing = next(path for path in (directory, *directory.parents) if path.exists())
+        reason += f" ({shutil.disk_usage(existing).free:,} bytes free on the filesystem of the node's dataset cache)"
+    return reason

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -369,6 +370,51 @@ def test_datasets_published_to_the_store_are_fetched_once_and_a_damaged_copy_is_
         datasets.on_this_node(str(location))
     assert "\n" not in str(err.value) and not (local / files[1].name).exists()
     assert not any(path.name.endswith(".part") for path in local.iterdir())
+
+
+def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services_starting, head_only_stitch):
+    """A node whose dataset cache is on a full filesystem (a tiny tmpfs in a mount namespace of its own): the
+    fetch fails with one line, the system's reason and the free space, and leaves no partial file."""
+    if (problem := isolation_problem()) is not None:
+        pytest.skip(problem)
+    from orchestration import datasets, storage
+
+    store = services_starting["store"]
+    location = storage.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
+    env = base_env(HOME=str(tmp_path / "home"), **store.env)
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in store.env.items():
+            patch.setenv(name, value)
+        datasets.publish(sorted(head_only_stitch.glob("*.npz")), location)
+    cache = tmp_path / "home" / ".cache" / "hiqc" / "datasets"  # the node cache under that HOME
+    cache.mkdir(parents=True)
+    fetch = (
+        "import json, os, sys\n"
+        "from orchestration.datasets import node_cache_for, on_this_node\n"
+        "from orchestration.storage import StoreLocation\n"
+        "try:\n"
+        "    on_this_node(sys.argv[1])\n"
+        "except Exception as err:\n"
+        "    left = sorted(os.listdir(node_cache_for(StoreLocation(sys.argv[1]))))\n"
+        "    print(json.dumps({'error': f'{type(err).__name__}: {err}', 'left': left}))\n"
+    )
+    done = subprocess.run(
+        ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c"]
+        + [f'mount -t tmpfs -o size=8k tmpfs {cache} && exec "$@"', "sh", str(BIN / "python"), "-c", fetch]
+        + [str(location)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0 and done.stdout, done.stdout + done.stderr
+    result = json.loads(done.stdout.splitlines()[-1])  # (after a line for each file that fitted)
+    error = result["error"]
+    assert error.startswith(f"HiqcError: dataset {location}: cannot be fetched into {cache}/"), error
+    full = r": No space left on device \([\d,]+ bytes free on the filesystem of the node's dataset cache\)$"
+    assert re.search(full, error), error
+    assert error.count("No space left") == 1 and "Errno" not in error, error
+    assert not [name for name in result["left"] if name.endswith(".part")], result["left"]
 
 
 def test_concurrent_fetches_on_one_node_copy_once(tmp_path):
