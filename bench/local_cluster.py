@@ -405,7 +405,10 @@ class IsolatedCluster:
         return RayNode(self.worker_args, self.env, log, launcher=self.launcher)
 
     def restart_worker(self, attempt: int) -> None:
-        """A new worker node in place of the one whose processes died (its `ray start` exits with them)."""
+        """A new worker node in place of the one whose raylet died, once its `ray start` has killed the
+        node's other processes and exited (its monitor looks every second). A SIGTERM before that would
+        drain the node instead, letting its running tasks finish."""
+        wait_until(lambda: self.worker.process.poll() is not None, NODE_START_TIMEOUT_S, "the dead worker node's exit")
         self.worker.stop()
         self.worker = self.start_worker(attempt)
 
