@@ -42,6 +42,10 @@ MLFLOW_START_TIMEOUT_S = 180.0
 # The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
 EMBEDDED_DATABASE = "mlflow.db"
 EMBEDDED_ARTIFACTS = "artifacts"
+# A metric write holds two of the store's connections at once (the run's, and its metrics' own session).
+# With SQLAlchemy's default pool of 15, about 15 writes in flight each hold one and wait for a second until
+# the pool times them out. SQLite connections cost only a file handle: one per session, no pool.
+EMBEDDED_POOL = {"MLFLOW_SQLALCHEMYSTORE_POOLCLASS": "NullPool"}
 
 
 def check_ray_address(address: str, option: str) -> str:
@@ -199,7 +203,7 @@ class MlflowServer:
             "1",
         ]
         # The server's background job runner serves MLflow's GenAI features, which a sweep does not use.
-        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **EMBEDDED_POOL}
         self.process = subprocess.Popen(
             command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=env, start_new_session=True
         )

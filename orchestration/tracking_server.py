@@ -20,8 +20,16 @@ from orchestration.storage import is_object_store, storage_problem
 
 BACKEND_SCHEMES = ("postgresql", "postgresql+psycopg")
 DEFAULT_PORT = 5000
-DEFAULT_WORKERS = 4
+DEFAULT_WORKERS = 2
 CONNECT_TIMEOUT_S = 10
+# Each server process takes at most this many requests at once (the thread pool of MLflow 3's ASGI-to-WSGI
+# bridge, anyio's default), and a metric write (MLflow 3.18's SqlAlchemyStore.log_batch) holds two database
+# connections at once. A pool smaller than the requests in flight plus one can deadlock: every request
+# holds one connection and waits for a second, until the pool's timeout fails them all. So each process's
+# pool can open one connection more than it takes requests, and keeps a few of them open.
+REQUESTS_PER_WORKER = 40
+CONNECTIONS_PER_WORKER = REQUESTS_PER_WORKER + 1
+CONNECTIONS_KEPT = 8
 
 
 def backend_store_problem(uri: str) -> str | None:
@@ -46,19 +54,37 @@ def artifacts_destination(destination: str) -> str:
     return str(Path(destination).expanduser().absolute())
 
 
-def check_backend_store(uri: str) -> None:
-    """The database answers (before MLflow's server, whose failure would be a long traceback in its log)."""
+def pool_settings() -> dict[str, str]:
+    """The environment of the server's processes that sizes their connection pools."""
+    return {
+        "MLFLOW_SQLALCHEMYSTORE_POOL_SIZE": str(CONNECTIONS_KEPT),
+        "MLFLOW_SQLALCHEMYSTORE_MAX_OVERFLOW": str(CONNECTIONS_PER_WORKER - CONNECTIONS_KEPT),
+    }
+
+
+def check_backend_store(uri: str, workers: int) -> None:
+    """The database answers, and takes as many connections as the server's pools may open (before
+    MLflow's server, whose failure would be a long traceback in its log)."""
     import sqlalchemy
 
     engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": CONNECT_TIMEOUT_S})
     try:
-        with engine.connect():
-            pass
+        with engine.connect() as connection:
+            allowed = int(connection.execute(sqlalchemy.text("SHOW max_connections")).scalar())
+            reserved = int(connection.execute(sqlalchemy.text("SHOW superuser_reserved_connections")).scalar())
     except sqlalchemy.exc.SQLAlchemyError as err:
         reason = " ".join(str(getattr(err, "orig", None) or err).split())
         fail(f"--backend-store: PostgreSQL at {urlsplit(uri).hostname} cannot be used: {reason}")
     finally:
         engine.dispose()
+    needed = workers * CONNECTIONS_PER_WORKER
+    if needed > allowed - reserved:
+        fail(
+            f"--workers: {workers} server processes may open {needed} connections to PostgreSQL at "
+            f"{urlsplit(uri).hostname}, which takes {allowed - reserved} (max_connections {allowed}, "
+            f"{reserved} reserved); lower --workers to {max(1, (allowed - reserved) // CONNECTIONS_PER_WORKER)} "
+            f"or raise max_connections"
+        )
 
 
 def server_command(backend_store: str, artifacts: str, host: str, port: int, workers: int) -> list[str]:
@@ -89,7 +115,7 @@ def cmd_serve(args) -> int:
     if args.workers < 1:
         fail(f"--workers: expected 1 or more, got {args.workers}")
     artifacts = artifacts_destination(args.artifacts_destination)
-    check_backend_store(args.backend_store)
+    check_backend_store(args.backend_store, args.workers)
     print(
         f"MLflow tracking server on http://{args.host}:{args.port} (backend store PostgreSQL "
         f"{urlsplit(args.backend_store).hostname}{urlsplit(args.backend_store).path}, artifacts {artifacts}); "
@@ -97,7 +123,7 @@ def cmd_serve(args) -> int:
         flush=True,
     )
     # The server's background job runner serves MLflow's GenAI features, which a sweep does not use.
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **pool_settings()}
     # Replaced by the server: a signal to this command (Ctrl-C, a supervisor's SIGTERM) reaches it directly.
     command = server_command(args.backend_store, artifacts, args.host, args.port, args.workers)
     os.execve(command[0], command, env)

@@ -514,6 +514,30 @@ def test_tracking_serve_bad_input_is_one_line(tmp_path, capsys):
         assert err.count("\n") == 1 and "hunter2" not in err
 
 
+def test_tracking_serve_refuses_more_server_processes_than_postgres_takes_connections(
+    tmp_path, services_starting, capsys, monkeypatch
+):
+    postgres = services_starting["postgres"]
+    monkeypatch.setenv("PGPASSWORD", postgres.password)
+    # The throwaway server takes PostgreSQL's default of 100 connections, 3 of them reserved; each server
+    # process may open 41 (40 requests at once, plus one).
+    workers = 3
+    status, out, err = hiqc_here(
+        "tracking",
+        "serve",
+        "--backend-store",
+        postgres.uri,
+        "--artifacts-destination",
+        str(tmp_path),
+        "--workers",
+        str(workers),
+        capsys=capsys,
+    )
+    assert status == 2 and out == "" and err.count("\n") == 1, out + err
+    assert err.startswith(f"hiqc: error: --workers: {workers} server processes may open 123 connections")
+    assert "which takes 97 (max_connections 100, 3 reserved); lower --workers to 2 or raise max_connections" in err
+
+
 def test_cluster_configs_install_the_gpu_extra():
     """The cluster launcher's config passes Ray's own schema validation; the KubeRay manifest has a
     head and a GPU worker group whose pods install the project with the gpu extra."""
