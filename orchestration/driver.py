@@ -38,6 +38,7 @@ from orchestration.tracking import (
     settle_runs,
     without_credentials,
 )
+from orchestration.tracking_writes import RetryingClient
 from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
@@ -293,7 +294,9 @@ def drive(
             },
         )
         print(f"MLflow: {redact_uri(trial_uri)} (experiment {sweep.experiment!r})", flush=True)
-        client = client_for(trial_uri)
+        # Its writes ride out an outage of the tracking server, as the trials' do: the runs' end states are
+        # recorded once the sweep's trials have returned.
+        client = RetryingClient(client_for(trial_uri))
         experiment_id = experiment_id_for(client, sweep.experiment)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(

@@ -3,7 +3,9 @@
 Each run (one seed of a trial) has exactly one MLflow run, found again by its run key (the `hiqc.trial_key`
 tag, a name kept from before): a retried or resumed run re-attaches to it, and metric steps at or below
 the last step already logged are skipped, so a run that repeats steps after restoring an older
-checkpoint never logs a step twice. The names it writes are those of `hiqc.schema`.
+checkpoint never logs a step twice. Metrics go through the trial's `MetricWriter` (in the background);
+the other writes of a run are few and wait for the server, riding out its outages the same way. The
+names it writes are those of `hiqc.schema`.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from hiqc.schema import (
 )
 from orchestration.spec import has_credentials
 from orchestration.sweep import RunSpec
+from orchestration.tracking_writes import MetricWriter
 
 VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
 # MLflow accepts at most this many params in one log_batch call.
@@ -175,12 +178,25 @@ def one_line(text: str) -> str:
     return line if len(line) <= MAX_FAILURE_LENGTH else line[: MAX_FAILURE_LENGTH - 3] + "..."
 
 
-def find_run(client, experiment_id: str, key: str):
-    """The MLflow run of run key `key`, or None. More than one would be a duplicate this module never makes."""
-    runs = client.search_runs(
-        [experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'", order_by=["attributes.start_time ASC"]
-    )
-    return runs[0] if runs else None
+def runs_of_key(client, experiment_id: str, key: str) -> list:
+    """The active MLflow runs of run key `key`, oldest first (ties by run id)."""
+    runs = client.search_runs([experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'")
+    return sorted(runs, key=lambda run: (run.info.start_time, run.info.run_id))
+
+
+def the_run(client, experiment_id: str, run_spec: RunSpec, commit: str) -> tuple[Any, bool]:
+    """The MLflow run of `run_spec`, and whether this call created it. There is only one: a create request
+    sent again after its answer was lost, or two attempts of a run attaching at once, can leave a second
+    run of the key. The oldest is kept, by whoever sees them, and the others, still empty, are deleted."""
+    runs = runs_of_key(client, experiment_id, run_spec.key)
+    created = not runs
+    if created:
+        client.create_run(experiment_id, run_name=run_spec.name, tags=run_tags(run_spec, commit))
+        runs = runs_of_key(client, experiment_id, run_spec.key)
+    kept, *extra = runs
+    for run in extra:
+        client.delete_run(run.info.run_id)
+    return kept, created
 
 
 def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
@@ -211,10 +227,14 @@ def now_ms() -> int:
 
 
 class RunLogger:
-    """The writer of one run's MLflow run, in the process training it."""
+    """The writer of one run's MLflow run, in the process training it: its metrics through the trial's
+    `writer`, its other writes through `client` directly."""
 
-    def __init__(self, client, run_id: str, status: str, last_train_step: int, last_eval_step: int):
+    def __init__(
+        self, client, writer: MetricWriter, run_id: str, status: str, last_train_step: int, last_eval_step: int
+    ):
         self.client = client
+        self.writer = writer
         self.run_id = run_id
         self.status = status  # as found on attaching
         self.last_train_step = last_train_step
@@ -224,6 +244,7 @@ class RunLogger:
     def attach(
         cls,
         client,
+        writer: MetricWriter,
         experiment_id: str,
         run_spec: RunSpec,
         spec_text: str,
@@ -233,18 +254,14 @@ class RunLogger:
         """Find the run's MLflow run by its key, or create it; make sure it holds the run's params, dataset and
         artifacts (a first attempt may have died in between) and, unless it is FINISHED, count the attempt
         and mark it RUNNING."""
-        run = find_run(client, experiment_id, run_spec.key)
-        if run is None:
-            run = client.create_run(experiment_id, run_name=run_spec.name, tags=run_tags(run_spec, commit))
-            found = cls(client, run.info.run_id, run.info.status, -1, -1)
-            found.log_inputs(run_spec, spec_text, logged_params={}, dataset=dataset, logged_dataset=False)
-            return found
+        run, created = the_run(client, experiment_id, run_spec, commit)
         found = cls(
             client,
+            writer,
             run.info.run_id,
             run.info.status,
-            last_logged_step(client, run.info.run_id, PROGRESS_METRIC),
-            last_logged_step(client, run.info.run_id, EVAL_OVERALL_METRIC),
+            -1 if created else last_logged_step(client, run.info.run_id, PROGRESS_METRIC),
+            -1 if created else last_logged_step(client, run.info.run_id, EVAL_OVERALL_METRIC),
         )
         if run.info.status == "FINISHED":
             return found
@@ -255,6 +272,8 @@ class RunLogger:
             dataset=dataset,
             logged_dataset=bool(run.inputs and run.inputs.dataset_inputs),
         )
+        if created:
+            return found
         if FAILURE_TAG in run.data.tags:
             client.delete_tag(run.info.run_id, FAILURE_TAG)
         client.set_tag(run.info.run_id, ATTEMPTS_TAG, str(int(run.data.tags.get(ATTEMPTS_TAG, "1")) + 1))
@@ -286,12 +305,24 @@ class RunLogger:
         for start in range(0, len(missing), PARAMS_PER_BATCH):
             self.client.log_batch(self.run_id, params=missing[start : start + PARAMS_PER_BATCH])
         if dataset is not None and not logged_dataset:
-            self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
+            self.log_dataset(dataset)
         present = {artifact.path for artifact in self.client.list_artifacts(self.run_id)}
         if CONFIG_ARTIFACT not in present:
             self.client.log_text(self.run_id, json.dumps(run_spec.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
         if SPEC_ARTIFACT not in present:
             self.client.log_text(self.run_id, spec_text, SPEC_ARTIFACT)
+
+    def log_dataset(self, dataset: DatasetRecord) -> None:
+        """Log the run's dataset input. Runs of one dataset attaching at once may each find the dataset
+        missing and create it: the later creation fails on the store's unique constraint, and is sent
+        again once, when the dataset exists and is linked instead."""
+        from mlflow.exceptions import MlflowException
+
+        try:
+            self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
+        except MlflowException:
+            if not self.client.get_run(self.run_id).inputs.dataset_inputs:
+                self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
 
     def log_train(self, step: int, metrics: dict[str, float]) -> None:
         if step <= self.last_train_step:
@@ -309,15 +340,20 @@ class RunLogger:
         from mlflow.entities import Metric
 
         timestamp = now_ms()
-        # One request, one transaction on the server: a killed trial leaves all of a step or none.
-        self.client.log_batch(
-            self.run_id, metrics=[Metric(key, float(value), timestamp, step) for key, value in metrics.items()]
-        )
+        # A step's points travel together (one request, one transaction on the server): a killed trial
+        # leaves all of a step or none.
+        self.writer.put(self.run_id, [Metric(key, float(value), timestamp, step) for key, value in metrics.items()])
 
     def finish(self) -> None:
+        self.writer.flush()
         self.client.set_terminated(self.run_id, "FINISHED")
 
     def fail(self, reason: str) -> None:
+        """End the run as FAILED with `reason`, after storing what it logged (when the writer can)."""
+        try:
+            self.writer.flush()
+        except Exception:  # the reason the run fails, which the tag records
+            pass
         self.client.set_tag(self.run_id, FAILURE_TAG, one_line(reason))
         self.client.set_terminated(self.run_id, "FAILED")
 

@@ -20,10 +20,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from hiqc.environ import environment
 from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, train_metric
 from orchestration import datasets
 from orchestration.sweep import RunSpec, Trial
 from orchestration.tracking import DatasetRecord, RunLogger, client_for
+from orchestration.tracking_writes import CLIENT_REQUESTS, MetricWriter, RetryingClient
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.
 GPU_MEMORY_HEADROOM = 0.9
@@ -132,6 +134,8 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], directory: Path):
         run.saved_at = step
         at_step = [other for other in runs if other.trained_to == step]
         if all(other.saved_at == step for other in at_step):
+            # A restored checkpoint resumes logging past the steps stored in MLflow: they must all be there.
+            run.logger.writer.flush()
             tune.report(tune_metrics(step, at_step), checkpoint=tune.Checkpoint.from_directory(str(directory)))
 
     return Callbacks(on_metrics, on_eval, on_checkpoint)
@@ -154,13 +158,24 @@ def run_trial(config: dict, runtime: TrialRuntime) -> None:
     limit_gpu_memory(runtime.gpu_fraction)
     if GPU_MEMORY_VARIABLE in os.environ:
         print(f"trial {trial.name}: {GPU_MEMORY_VARIABLE}={os.environ[GPU_MEMORY_VARIABLE]}", flush=True)
+    client = RetryingClient(client_for(runtime.tracking_uri))
+    with environment(CLIENT_REQUESTS), MetricWriter(client) as writer:
+        train_trial(trial, runtime, client, writer)
+
+
+def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWriter) -> None:
     from hiqc.train import TrainingDiverged, train_seeds
 
-    client = client_for(runtime.tracking_uri)
     runs = []
     for spec in trial.runs:
         logger = RunLogger.attach(
-            client, runtime.experiment_id, spec, runtime.spec_text, runtime.commit, runtime.datasets.get(spec.env)
+            client,
+            writer,
+            runtime.experiment_id,
+            spec,
+            runtime.spec_text,
+            runtime.commit,
+            runtime.datasets.get(spec.env),
         )
         if logger.finished:
             print(f"run {spec.name} ({spec.key}): its MLflow run {logger.run_id} is already FINISHED", flush=True)

@@ -21,6 +21,7 @@ from hiqc.schema import (
 )
 from orchestration.sweep import parse_spec
 from orchestration.tracking import RunLogger, client_for, dataset_record, experiment_id_for
+from orchestration.tracking_writes import MetricWriter
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -43,16 +44,17 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
     experiment_id = experiment_id_for(client, sweep.experiment)
     dataset = dataset_record(POINTMAZE, "generated", str(tmp_path), {"train.npz": "ab", "val.npz": "cd"}, seed=0)
     rates = {task_result(task): task / 10 for task in TASK_IDS}
-    for run in sweep.runs:
-        logger = RunLogger.attach(client, experiment_id, run, sweep.text, COMMIT, dataset)
-        logger.log_train(
-            500, {train_metric("total_loss"): 0.5, val_metric("total_loss"): 0.6, STEPS_PER_SECOND_METRIC: 9.0}
-        )
-        logger.log_eval(500, {**rates, OVERALL_RESULT: sum(rates.values()) / len(rates)})
-        if run is finished:
-            logger.finish()
-        else:
-            logger.fail(DIVERGED_PREFIX + "loss became non-finite at step 600 (train/total_loss)")
+    with MetricWriter(client) as writer:
+        for run in sweep.runs:
+            logger = RunLogger.attach(client, writer, experiment_id, run, sweep.text, COMMIT, dataset)
+            logger.log_train(
+                500, {train_metric("total_loss"): 0.5, val_metric("total_loss"): 0.6, STEPS_PER_SECOND_METRIC: 9.0}
+            )
+            logger.log_eval(500, {**rates, OVERALL_RESULT: sum(rates.values()) / len(rates)})
+            if run is finished:
+                logger.finish()
+            else:
+                logger.fail(DIVERGED_PREFIX + "loss became non-finite at step 600 (train/total_loss)")
 
     loaded = load_runs(sweep.experiment, store, sweep=sweep.name)
     assert loaded.untagged_run_ids == () and loaded.specs == {sweep.name: sweep.text}

@@ -14,6 +14,7 @@ from hiqc.cli import main
 from orchestration.sweep import parse_spec
 from orchestration.sweep_files import MLFLOW_DIR, RECORD_FILE, SPEC_FILE, write_json
 from orchestration.tracking import RunLogger, client_for, experiment_id_for
+from orchestration.tracking_writes import MetricWriter
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -46,8 +47,9 @@ def test_status_reads_the_sqlite_file_when_the_embedded_server_stops_answering(t
     (sweep.directory / SPEC_FILE).write_text(text)
     client = client_for(f"sqlite:///{sweep.directory / MLFLOW_DIR / 'mlflow.db'}")
     experiment_id = experiment_id_for(client, sweep.experiment)
-    for run in sweep.runs:
-        RunLogger.attach(client, experiment_id, run, text, COMMIT).finish()
+    with MetricWriter(client) as writer:
+        for run in sweep.runs:
+            RunLogger.attach(client, writer, experiment_id, run, text, COMMIT).finish()
 
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), HealthOnly)
     threading.Thread(target=server.serve_forever, daemon=True).start()
