@@ -72,6 +72,12 @@ MAX_FAILURES = 10
 # A filesystem too small for any dataset file: its lock files (empty) fit, a dataset does not.
 FULL_CACHE_SIZE = "8k"
 SWEEP_TIMEOUT_S = 900
+COLUMN_HEADERS = {
+    "runs_duplicated": "runs twice",
+    "left_running": "left RUNNING",
+    "reattaches": "re-attaches",
+    "tune_retries": "Tune retries",
+}
 ACTOR_EXIT_TIMEOUT_S = 120
 
 
@@ -246,30 +252,22 @@ def kill_worker_raylet(sweep: Sweep) -> str:
     return "SIGKILL to the worker node's raylet, then the node started again"
 
 
-def stop_tracking(sweep: Sweep) -> str:
-    sweep.wait_for_trigger()
-    tracking = sweep.bed.tracking
-    tracking.stop()
-    time.sleep(TRACKING_OUTAGE_S)
-    tracking.start()
-    tracking.wait_until_ready()
-    return f"MLflow server stopped for {TRACKING_OUTAGE_S} s, then started on its port and database"
+def outage(stop, start, seconds: float, what: str):
+    """A fault: `stop(bed)` once the sweep reaches the trigger step, `start(bed)` `seconds` later."""
+
+    def inject(sweep: Sweep) -> str:
+        sweep.wait_for_trigger()
+        stop(sweep.bed)
+        time.sleep(seconds)
+        start(sweep.bed)
+        return f"{what} for {seconds} s"
+
+    return inject
 
 
-def restart_database(sweep: Sweep) -> str:
-    sweep.wait_for_trigger()
-    sweep.bed.postgres.shut_down()
-    time.sleep(DATABASE_OUTAGE_S)
-    sweep.bed.postgres.start()
-    return f"PostgreSQL stopped (fast) for {DATABASE_OUTAGE_S} s under the tracking server, then started"
-
-
-def stop_store(sweep: Sweep) -> str:
-    sweep.wait_for_trigger()
-    sweep.bed.store.stop()
-    time.sleep(STORE_OUTAGE_S)
-    sweep.bed.store.start()
-    return f"object store stopped for {STORE_OUTAGE_S} s while the trials checkpoint, then started (objects kept)"
+def start_tracking(bed: Bed) -> None:
+    bed.tracking.start()
+    bed.tracking.wait_until_ready()
 
 
 FULL_DISK = 8
@@ -290,9 +288,28 @@ FAULTS = {
     2: ("SIGTERM trial worker", lambda sweep: kill_trial_worker(sweep, signal.SIGTERM)),
     3: ("SIGKILL driver + resume", kill_driver),
     4: ("SIGKILL worker raylet", kill_worker_raylet),
-    5: ("MLflow server down", stop_tracking),
-    6: ("PostgreSQL restart", restart_database),
-    7: ("object store down", stop_store),
+    5: (
+        "MLflow server down",
+        outage(lambda bed: bed.tracking.stop(), start_tracking, TRACKING_OUTAGE_S, "MLflow server stopped"),
+    ),
+    6: (
+        "PostgreSQL restart",
+        outage(
+            lambda bed: bed.postgres.shut_down(),
+            lambda bed: bed.postgres.start(),
+            DATABASE_OUTAGE_S,
+            "PostgreSQL stopped (fast) under the tracking server",
+        ),
+    ),
+    7: (
+        "object store down",
+        outage(
+            lambda bed: bed.store.stop(),
+            lambda bed: bed.store.start(),
+            STORE_OUTAGE_S,
+            "object store stopped while the trials checkpoint (its objects kept)",
+        ),
+    ),
     FULL_DISK: ("full dataset cache", lambda sweep: f"a {FULL_CACHE_SIZE} tmpfs over the worker's {NODE_CACHE}"),
 }
 
@@ -456,23 +473,12 @@ def main() -> None:
     for result in results:
         result["extra_wall_s"] = result["wall_s"] - baseline_s
 
+    counts = ("runs_lost", "runs_duplicated", "steps_lost", "steps_twice", "left_running", "reattaches", "tune_retries")
     common.print_table(
         results,
-        [
-            ("fault", "#", ""),
-            ("name", "fault", ""),
-            ("all_finished", "all FINISHED", ""),
-            ("runs_lost", "runs lost", "d"),
-            ("runs_duplicated", "runs twice", "d"),
-            ("steps_lost", "steps lost", "d"),
-            ("steps_twice", "steps twice", "d"),
-            ("left_running", "left RUNNING", "d"),
-            ("reattaches", "re-attaches", "d"),
-            ("tune_retries", "Tune retries", "d"),
-            ("wall_s", "wall s", ".0f"),
-            ("extra_wall_s", "extra s", "+.0f"),
-            ("as_expected", "as expected", ""),
-        ],
+        [("fault", "#", ""), ("name", "fault", ""), ("all_finished", "all FINISHED", "")]
+        + [(key, COLUMN_HEADERS.get(key, key.replace("_", " ")), "d") for key in counts]
+        + [("wall_s", "wall s", ".0f"), ("extra_wall_s", "extra s", "+.0f"), ("as_expected", "as expected", "")],
     )
     for result in results:
         for failure in result["failures"]:
