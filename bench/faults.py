@@ -57,6 +57,7 @@ from bench.local_cluster import (
 from hiqc.schema import ATTEMPTS_TAG, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC
 from orchestration.datasets import NODE_CACHE
 from orchestration.sweep import parse_spec
+from orchestration.tracking import git_commit
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
 TINY_OVERRIDES = {"hidden_dims": [32, 32], "batch_size": 64}
@@ -73,6 +74,7 @@ MAX_FAILURES = 10
 FULL_CACHE_SIZE = "8k"
 SWEEP_TIMEOUT_S = 900
 COLUMN_HEADERS = {
+    "failed": "FAILED",
     "runs_duplicated": "runs twice",
     "left_running": "left RUNNING",
     "reattaches": "re-attaches",
@@ -170,6 +172,7 @@ class Sweep:
         self.exit_codes: list[int] = []
         self.hung = False
         self.driver: subprocess.Popen | None = None
+        self.struck_at: int | None = None  # the furthest step any run had logged when the fault struck
 
     def start(self, *command: str) -> None:
         log = self.bed.logs / f"{self.name}-driver-{len(self.logs)}.log"
@@ -197,6 +200,7 @@ class Sweep:
         )
         if self.driver.poll() is not None:
             raise RuntimeError(f"sweep {self.name} ended before its fault: {self.output()[-3000:]}")
+        self.struck_at = trained_to(self.bed, self.name)
 
     def wait(self, deadline: float) -> None:
         try:
@@ -375,6 +379,7 @@ def measure(sweep: Sweep, wall_s: float) -> dict:
         "steps_lost": steps_lost,
         "steps_twice": steps_twice,
         "left_running": sum(value == "RUNNING" for value in status.values()),
+        "failed": sum(value == "FAILED" for value in status.values()),
         "reattaches": sum(int(run_tags.get(ATTEMPTS_TAG, "1")) - 1 for run_tags in tags.values()),
         "tune_retries": len(re.findall(r"^\S+ retried ", output, re.MULTILINE)),
         "resumed_from_steps": sorted(map(int, re.findall(r"resuming from its checkpoint at step (\d+)", output))),
@@ -394,11 +399,10 @@ def run_one(bed: Bed, number: int | None, steps: int, name: str) -> dict:
     started = time.monotonic()
     deadline = started + SWEEP_TIMEOUT_S
     sweep.run()
-    injected = injected_at = error = None
+    injected = error = None
     try:
         if number is not None:
             injected = FAULTS[number][1](sweep)
-            injected_at = trained_to(bed, name)
         sweep.wait(deadline)
     except Exception as err:  # reported in the fault's row; the other faults still run
         error = f"{type(err).__name__}: {err}"
@@ -415,7 +419,7 @@ def run_one(bed: Bed, number: int | None, steps: int, name: str) -> dict:
         "fault": number,
         "name": name if number is None else FAULTS[number][0],
         "injected": injected,
-        "furthest_step_after_injection": injected_at,
+        "struck_at_step": sweep.struck_at,
         "error": error,
         **measured,
     }
@@ -473,7 +477,8 @@ def main() -> None:
     for result in results:
         result["extra_wall_s"] = result["wall_s"] - baseline_s
 
-    counts = ("runs_lost", "runs_duplicated", "steps_lost", "steps_twice", "left_running", "reattaches", "tune_retries")
+    counts = ("failed", "runs_lost", "runs_duplicated", "steps_lost", "steps_twice", "left_running")
+    counts += ("reattaches", "tune_retries")
     common.print_table(
         results,
         [("fault", "#", ""), ("name", "fault", ""), ("all_finished", "all FINISHED", "")]
@@ -493,7 +498,12 @@ def main() -> None:
                 "checkpoint_every": CHECKPOINT_EVERY,
                 "fault_at_step": TRIGGER_STEP,
                 "max_failures": MAX_FAILURES,
+                "max_failures_full_disk": 0,
+                "outages_s": {"tracking": TRACKING_OUTAGE_S, "database": DATABASE_OUTAGE_S, "store": STORE_OUTAGE_S},
+                "full_cache_size": FULL_CACHE_SIZE,
             },
+            "object_store": "moto, run by bench/s3_server.py: its objects saved to disk at a stop, loaded at a start",
+            "commit": git_commit(common.RESULTS.parent.parent),
             "results": [{k: v for k, v in result.items() if k != "driver_logs"} for result in results],
         }
     }
