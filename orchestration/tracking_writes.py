@@ -11,9 +11,9 @@ server means fewer, larger requests rather than a waiting trial. A request sent 
 same points with the same timestamps, and MLflow stores a point once per (key, timestamp, step,
 value): a request that reached the server before its answer was lost stores nothing twice. Each
 run's points leave in the order they came, a step's points in one request, so what the server holds
-of a run is always a prefix of what the trial logged, in whole steps. `flush` returns once
-everything handed over before it is stored: the trial waits for it before it reports a checkpoint,
-so a checkpoint never runs ahead of its metrics. The queue is bounded: a trial that outruns an
+of a run is always a prefix of what the trial logged, in whole steps. `stored_through(mark)` tells
+when everything handed over before a `mark()` is stored, and `flush` waits for it: a trial reports a
+checkpoint only then, so a checkpoint never runs ahead of its metrics. The queue is bounded: a trial that outruns an
 unreachable server for long enough waits in `put`; it never drops a point.
 """
 
@@ -38,13 +38,9 @@ FIRST_PAUSE_S = 0.5
 LONGEST_PAUSE_S = 15.0
 # HTTP statuses MLflow's own client treats as transient, as this module does.
 TRANSIENT_STATUSES = frozenset({408, 429, 500, 502, 503, 504})
-# In the trial's process, MLflow's own retries are short: this module's retry loop rides out outages, and
-# it sees each failed attempt (MLflow's defaults would sleep minutes inside one call).
-CLIENT_REQUESTS = {
-    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
-    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
-    "MLFLOW_HTTP_REQUEST_TIMEOUT": "60",
-}
+# In the trial's process, this module's retry loop is the only one: MLflow's own defaults would sleep for
+# minutes inside one call, unseen.
+CLIENT_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "60"}
 
 T = TypeVar("T")
 
@@ -121,9 +117,9 @@ class MetricWriter:
         self.client = client
         self.capacity = capacity
         self.pending: collections.deque[tuple[str, list[Any]]] = collections.deque()  # (run id, metrics)
-        self.queued = 0  # points in `pending` and in the batch being sent
-        self.handed = 0  # points handed over, ever
-        self.stored = 0  # points stored, ever
+        self.queued = 0  # points in `pending` and in the requests being sent
+        self.handed = 0  # steps handed over, ever: the mark of the latest
+        self.stored_to = 0  # the mark through which every step is stored
         self.error: BaseException | None = None
         self.closing = False
         self.changed = threading.Condition()
@@ -150,14 +146,25 @@ class MetricWriter:
                 self.raise_error()
             self.pending.append((run_id, metrics))
             self.queued += len(metrics)
-            self.handed += len(metrics)
+            self.handed += 1
             self.changed.notify_all()
 
+    def mark(self) -> int:
+        """The mark of the steps handed over so far, for `stored_through`."""
+        with self.changed:
+            return self.handed
+
+    def stored_through(self, mark: int) -> bool:
+        """Whether every step handed over up to `mark` is stored (raises the writer's error, if any)."""
+        with self.changed:
+            self.raise_error()
+            return self.stored_to >= mark
+
     def flush(self) -> None:
-        """Wait until every point handed over before this call is stored (or the writer gave up)."""
+        """Wait until every step handed over before this call is stored (or the writer gave up)."""
         with self.changed:
             target = self.handed
-            while self.stored < target:
+            while self.stored_to < target:
                 self.raise_error()
                 self.changed.wait()
             self.raise_error()
@@ -178,7 +185,8 @@ class MetricWriter:
 
     def take_requests(self) -> list[tuple[str, list[Any]]]:
         """Everything pending (under the lock), as `log_batch` requests: each run's points in the order
-        they came, in as few requests as MLflow's limit allows, a step never split across two."""
+        they came, in as few requests as MLflow's limit allows, a step never split across two. Once they
+        are all sent, every step up to the current mark is stored."""
         by_run: dict[str, list[list[Any]]] = {}
         while self.pending:
             run_id, metrics = self.pending.popleft()
@@ -195,7 +203,7 @@ class MetricWriter:
                     self.changed.wait()
                 if not self.pending:
                     return
-                requests = self.take_requests()
+                requests, through = self.take_requests(), self.handed
             for run_id, metrics in requests:
                 try:
                     self.client.log_batch(run_id, metrics=metrics)
@@ -206,5 +214,7 @@ class MetricWriter:
                     return
                 with self.changed:
                     self.queued -= len(metrics)
-                    self.stored += len(metrics)
                     self.changed.notify_all()
+            with self.changed:
+                self.stored_to = through
+                self.changed.notify_all()

@@ -12,12 +12,14 @@ FAILED and is re-raised, and Tune retries the trial up to the spec's `max_failur
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from hiqc.environ import environment
@@ -108,11 +110,54 @@ def restore_tune_checkpoint(directory: Path, runs: list[RunSpec]) -> None:
             print(f"run {run.name} ({run.key}): resuming from its checkpoint at step {step}", flush=True)
 
 
-def run_callbacks(run: TrackedRun, runs: list[TrackedRun], directory: Path):
-    """The callbacks of one run: its metrics to its own MLflow run; the trial's Tune checkpoint
-    (`directory`, every run's) once per checkpoint step, when the last of the runs that trained to that
-    step has saved its own (a diverged run trains no further; a run restored behind the others catches
-    up alone first)."""
+class CheckpointReports:
+    """The trial's checkpoint reports to Tune. A restored checkpoint resumes logging past the steps MLflow
+    holds, so a checkpoint is reported only once every metric logged before it is stored. Training does
+    not wait for that: the report is made at the first callback that finds them stored. A run that saves
+    its next checkpoint while one is still waiting changes the files of the one waiting; only then does
+    the trial wait for the metrics, and it reports the directory as it is (each run's newest checkpoint,
+    all their metrics stored): a trial waits on tracking only when the server is a whole checkpoint
+    interval behind."""
+
+    def __init__(self, writer: MetricWriter, report: Callable[[dict], None]):
+        self.writer = writer
+        self.report = report  # reports the trial's directory as a checkpoint, with these metrics
+        self.waiting: tuple[dict, int] | None = None  # (the report's metrics, the writer's mark at saving)
+
+    def saved(self, metrics: dict) -> None:
+        """Every run that trained to a step has saved its checkpoint of that step."""
+        self.waiting = (metrics, self.writer.mark())
+        self.poll()
+
+    def files_changing(self) -> None:
+        """A run saved a checkpoint: the files of a waiting report are no longer those it was saved with."""
+        if self.waiting is not None:
+            self.writer.flush()
+            self.poll()
+
+    def poll(self) -> None:
+        if self.waiting is not None and self.writer.stored_through(self.waiting[1]):
+            metrics, _ = self.waiting
+            self.waiting = None
+            self.report(metrics)
+
+    def close(self) -> None:
+        """Training ended: report the checkpoint still waiting, once its metrics are stored."""
+        if self.waiting is not None:
+            self.writer.flush()
+            self.poll()
+
+
+def report_checkpoint(directory: Path, metrics: dict) -> None:
+    from ray import tune
+
+    tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(directory)))
+
+
+def run_callbacks(run: TrackedRun, runs: list[TrackedRun], reports: CheckpointReports):
+    """The callbacks of one run: its metrics to its own MLflow run; the trial's Tune checkpoint (every
+    run's) once per checkpoint step, when the last of the runs that trained to that step has saved its own
+    (a diverged run trains no further; a run restored behind the others catches up alone first)."""
     from ray import tune
 
     from hiqc.train import Callbacks
@@ -121,6 +166,7 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], directory: Path):
         run.logger.log_train(step, metrics)
         run.trained_to = step
         run.latest["total_loss"] = metrics[train_metric("total_loss")]
+        reports.poll()
 
     def on_eval(step: int, results: dict) -> None:
         run.logger.log_eval(step, results)
@@ -129,14 +175,14 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], directory: Path):
         at_step = [other for other in runs if other.trained_to >= step and other.evaluated_at <= step]
         if all(other.evaluated_at == step for other in at_step):
             tune.report({**tune_metrics(step, at_step), EVALUATED_METRIC: step})
+        reports.poll()
 
     def on_checkpoint(step: int, path: Path) -> None:
         run.saved_at = step
+        reports.files_changing()
         at_step = [other for other in runs if other.trained_to == step]
         if all(other.saved_at == step for other in at_step):
-            # A restored checkpoint resumes logging past the steps stored in MLflow: they must all be there.
-            run.logger.writer.flush()
-            tune.report(tune_metrics(step, at_step), checkpoint=tune.Checkpoint.from_directory(str(directory)))
+            reports.saved(tune_metrics(step, at_step))
 
     return Callbacks(on_metrics, on_eval, on_checkpoint)
 
@@ -189,6 +235,7 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
     directory = Path(tempfile.gettempdir()) / "hiqc-trials" / trial.key
     shutil.rmtree(directory, ignore_errors=True)
     diverged: dict[int, TrainingDiverged] = {}
+    reports = CheckpointReports(writer, lambda metrics: report_checkpoint(directory, metrics))
     try:
         config = runs[0].spec.config
         # The run's params keep the dataset's storage location; this node reads its own copy.
@@ -199,14 +246,19 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
             config,
             [run.spec.seed for run in runs],
             [directory / run.spec.key for run in runs],
-            [run_callbacks(run, runs, directory) for run in runs],
+            [run_callbacks(run, runs, reports) for run in runs],
             progress=False,
             eval_workers=runtime.eval_workers,
             eval_in_background=runtime.eval_in_background,
         )
+        reports.close()
     except TrainingDiverged as err:
         diverged = err.by_seed
+        reports.close()
     except Exception as err:
+        # The retry resumes from the checkpoint still waiting, unless tracking is what failed.
+        with contextlib.suppress(Exception):
+            reports.close()
         for run in runs:
             run.logger.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
         raise
