@@ -359,6 +359,8 @@ def check_common(config: dict[str, Any]) -> None:
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """`key=value` strings (values in YAML/JSON syntax: 3, 0.5, true, [256, 256], flow) into a dict."""
+    import reprlib
+
     import yaml
 
     from hiqc import yaml_safe
@@ -371,7 +373,8 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
         try:
             overrides[key.strip()] = yaml_safe.load(text) if text.strip() else ""
         except yaml.YAMLError as err:
-            fail(f"--set {key}: cannot read value {text!r}: {getattr(err, 'problem', None) or err}")
+            # The value is shortened: one written thousands of characters long is refused too.
+            fail(f"--set {key}: cannot read value {reprlib.repr(text)}: {getattr(err, 'problem', None) or err}")
     return overrides
 
 

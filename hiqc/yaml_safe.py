@@ -1,5 +1,5 @@
-"""Safe YAML loading for configs and specs: exponent floats are numbers, and two silent ways of
-reading something other than what was written are refused.
+"""Safe YAML loading for configs and specs: exponent floats are numbers, and what would be read as
+something other than what was written, or cannot be a config at all, is refused.
 
 - PyYAML follows YAML 1.1, whose float pattern needs a dot (`3.0e-4`), so a plain `lr: 3e-4` would
   load as the string "3e-4". Config values are written like that all the time; this loader adds the
@@ -8,6 +8,10 @@ reading something other than what was written are refused.
   lines of both.
 - NaN and infinity (`.nan`, `.inf`, or a literal like `1e999` that overflows) are no value a config or
   spec can mean: refused, naming the line.
+- Collections nested more than `MAX_NESTING` levels deep (aliases counted where they are used), or
+  an alias inside the collection it names (nesting without end): refused, naming the line. PyYAML
+  composes nested collections recursively, and so do the validation and logging of what is read, so
+  a file nested thousands of levels deep would end in a RecursionError.
 
 Nothing else changes from `yaml.SafeLoader`: no arbitrary objects, no code.
 """
@@ -18,6 +22,8 @@ import re
 import yaml
 
 MERGE_TAG = "tag:yaml.org,2002:merge"
+# A spec or config nests a handful of collections (a spec's environments, their overrides, a list value).
+MAX_NESTING = 32
 
 
 class ContentError(yaml.MarkedYAMLError):
@@ -25,6 +31,45 @@ class ContentError(yaml.MarkedYAMLError):
 
 
 class SafeLoader(yaml.SafeLoader):
+    def __init__(self, stream):
+        super().__init__(stream)
+        self.enclosing = 0  # collections around the node being composed
+        self.levels: dict[int, int] = {}  # id of a composed node -> collection levels it spans, aliases expanded
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            node = super().compose_node(parent, index)
+            if id(node) not in self.levels:  # its collection is still being composed: this alias is inside it
+                raise ContentError(
+                    problem=f"alias *{event.anchor} is inside the collection it names, which then nests without end",
+                    problem_mark=event.start_mark,
+                )
+            if self.enclosing + self.levels[id(node)] > MAX_NESTING:
+                raise self.too_deep(event)
+            return node
+        opens = isinstance(event, yaml.CollectionStartEvent)
+        if self.enclosing + opens > MAX_NESTING:
+            raise self.too_deep(event)
+        self.enclosing += opens
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self.enclosing -= opens
+        if isinstance(node, yaml.MappingNode):
+            children = [child for pair in node.value for child in pair]
+        else:
+            children = node.value if isinstance(node, yaml.SequenceNode) else []
+        self.levels[id(node)] = opens + max((self.levels[id(child)] for child in children), default=0)
+        return node
+
+    @staticmethod
+    def too_deep(event) -> "ContentError":
+        return ContentError(
+            problem=f"collections are nested more than {MAX_NESTING} levels deep; a spec or config needs a few",
+            problem_mark=event.start_mark,
+        )
+
     def construct_mapping(self, node, deep=False):
         if isinstance(node, yaml.MappingNode):
             first_lines = {}
@@ -63,8 +108,8 @@ SafeLoader.add_implicit_resolver(
 
 
 def load(text: str):
-    """`yaml.safe_load`, with exponent floats such as 3e-4 read as floats, and repeated keys and
-    non-finite numbers refused (a `ContentError`, which is a `yaml.YAMLError`)."""
+    """`yaml.safe_load`, with exponent floats such as 3e-4 read as floats, and repeated keys,
+    non-finite numbers and collections nested too deep refused (a `ContentError`, which is a `yaml.YAMLError`)."""
     return yaml.load(text, Loader=SafeLoader)
 
 

@@ -113,3 +113,35 @@ def test_unwritable_storage_is_one_line_before_anything_starts(capsys, tmp_path)
     assert code == 2 and err.count("\n") == 1, err
     assert "storage: cannot create or write the sweep directory /proc/nope/checks" in err
     assert "running on" not in out
+
+
+DEEP = 3000  # far past Python's recursion limit
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        "[" * DEEP + "]" * DEEP,
+        "{a: " * DEEP + "1" + "}" * DEEP,
+        "\n" + "".join("  " * level + "a:\n" for level in range(2, DEEP + 2)) + "  " * (DEEP + 2) + "1",
+        # Each alias nests the one before 20 levels deeper: nesting counts an alias where it is used.
+        "[" + ", ".join(f"&a{i} " + "[" * 20 + (f"*a{i - 1}" if i else "1") + "]" * 20 for i in range(3)) + "]",
+    ],
+    ids=["lists", "flow maps", "block maps", "aliases"],
+)
+def test_yaml_nested_too_deep_is_one_line_naming_the_file(capsys, tmp_path, value):
+    spec = tmp_path / "deep.yaml"
+    spec.write_text(spec_text().replace("seeds:", f"overrides:\n  hidden_dims: {value}\nseeds:"))
+    code, out, err = run(capsys, "sweep", "validate", str(spec))
+    assert code == 2 and out == "" and err.count("\n") == 1, err[-3000:]
+    assert err.startswith(f"hiqc: error: {spec}: at line ") and "nested more than 32 levels deep" in err, err
+    code, out, err = run(capsys, "config", "--method", "gcbc", "--env", ENV, "--set", f"hidden_dims={value}")
+    assert code == 2 and out == "" and err.count("\n") == 1 and len(err) < 200, err[-3000:]
+    assert err.startswith("hiqc: error: --set hidden_dims: ") and "nested more than 32 levels deep" in err, err
+
+
+def test_yaml_nesting_up_to_the_limit_and_an_alias_inside_its_own_collection():
+    assert yaml_safe.load("[" * yaml_safe.MAX_NESTING + "]" * yaml_safe.MAX_NESTING) is not None
+    with pytest.raises(yaml.YAMLError, match="alias \\*a is inside the collection it names"):
+        yaml_safe.load("x: &a [1, *a]")
+
