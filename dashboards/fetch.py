@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import tempfile
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -44,7 +43,6 @@ SERVED_ARTIFACTS_DIR = "artifacts"
 RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
-CONNECT_TIMEOUT_S = 10.0
 
 History = tuple[tuple[int, float], ...]
 
@@ -131,17 +129,12 @@ def _default_tracking_uri() -> str:
 
 def _check_reachable(uri: str) -> None:
     """Fail fast, in one line, where MLflow would retry for minutes or silently create a new store."""
-    parsed = urlparse(uri)
+    from orchestration.tracking import check_tracking_server
+
     database = sqlite_database_path(uri)
     if database is not None and not database.is_file():
         fail(f"no MLflow database at {database} (tracking URI {uri})")  # MLflow would create an empty one
-    if parsed.scheme in ("http", "https"):
-        port = parsed.port or (443 if parsed.scheme == "https" else 80)
-        try:
-            with socket.create_connection((parsed.hostname, port), timeout=CONNECT_TIMEOUT_S):
-                pass
-        except OSError as err:
-            fail(f"cannot reach MLflow tracking server {parsed.hostname}:{port} ({uri}): {err.strerror or err}")
+    check_tracking_server(uri, "tracking URI")
 
 
 def sqlite_database_path(uri: str) -> Path | None:

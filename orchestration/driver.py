@@ -25,6 +25,7 @@ from orchestration.sweep_files import (
     RECORD_FILE,
     SPEC_FILE,
     TUNE_DIR,
+    answering_tracking_uri_of,
     tracking_uri_of,
     write_json,
 )
@@ -232,10 +233,11 @@ def run_sweep(
     `verbose` shows Ray's tables instead of the one-line event log. Returns 0 when every run finished,
     1 otherwise."""
     check_storage(sweep, tracking_uri)
+    uri = answering_tracking_uri_of(sweep, tracking_uri)
     check_mode(sweep, mode)
     datasets.check_sources(sweep)
     with driver_lock(sweep):
-        return drive(sweep, mode, address, tracking_uri, commit, verbose)
+        return drive(sweep, mode, address, uri, commit, verbose)
 
 
 def dataset_records(sweep: Sweep) -> dict[str, DatasetRecord]:
@@ -259,15 +261,13 @@ def dataset_records(sweep: Sweep) -> dict[str, DatasetRecord]:
     return records
 
 
-def drive(
-    sweep: Sweep, mode: str, address: str | None, tracking_uri: str | None, commit: str | None, verbose: bool
-) -> int:
+def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit: str | None, verbose: bool) -> int:
+    """Run the sweep's trials, tracked at `uri` (None: an embedded server started here)."""
     print(
         f"sweep {sweep.name}: {counted(len(sweep.trials), 'trial')} ({counted(len(sweep.runs), 'run')}) "
         f"in {sweep.directory}",
         flush=True,
     )
-    uri = tracking_uri_of(sweep, tracking_uri)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
     with (
         tracking_server(sweep, uri) as (trial_uri, server),

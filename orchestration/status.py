@@ -27,10 +27,10 @@ from orchestration.sweep_files import (
     JOB_FILE,
     LOCK_FILE,
     MLFLOW_DIR,
+    answering_tracking_uri_of,
     embedded_read_uri,
     embedded_store_uri,
     read_json,
-    tracking_uri_of,
 )
 from orchestration.tracking import client_for, redact_uri, sweep_runs
 
@@ -197,7 +197,7 @@ def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
         line, job_running = describe_job(job)
         print(line)
         driver = driver or job_running
-    tracked = tracking_uri_of(sweep, tracking_uri)
+    tracked = answering_tracking_uri_of(sweep, tracking_uri)
     uri = tracked or embedded_read_uri(sweep)
     embedded_server = tracked is None and uri is not None and uri.startswith("http")
     try:

@@ -21,6 +21,7 @@ from hiqc.errors import fail
 from orchestration import cluster
 from orchestration.storage import StoreLocation, check_reachable, storage_root, write_text_atomically
 from orchestration.sweep import Sweep, parse_spec
+from orchestration.tracking import check_tracking_server
 
 TUNE_DIR = "tune"
 MLFLOW_DIR = "mlflow"
@@ -53,17 +54,36 @@ def write_json(path: Path | StoreLocation, data: dict) -> None:
     write_text_atomically(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
+def tracking_uri_and_source(sweep: Sweep, given: str | None) -> tuple[str | None, str]:
+    """The tracking server the sweep reports to, and where that is said: --tracking-uri, else the one it
+    used before (its record), else the spec's; (None, "") for the embedded server."""
+    record = sweep.directory / RECORD_FILE
+    candidates = (
+        (given, "--tracking-uri"),
+        (read_json(record).get("tracking_uri"), f"tracking_uri in {record}"),
+        (sweep.spec.mlflow.tracking_uri, "mlflow.tracking_uri"),
+    )
+    return next(((uri, source) for uri, source in candidates if uri), (None, ""))
+
+
 def tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
-    """The tracking server the sweep reports to: --tracking-uri, else the one it used before, else the
-    spec's; None for the embedded server."""
-    recorded = read_json(sweep.directory / RECORD_FILE)
-    return given or recorded.get("tracking_uri") or sweep.spec.mlflow.tracking_uri
+    """The tracking server the sweep reports to (see `tracking_uri_and_source`); None for the embedded server."""
+    return tracking_uri_and_source(sweep, given)[0]
+
+
+def answering_tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
+    """`tracking_uri_of`, once its server has answered: the check of a command that is about to use it,
+    one line naming where the URI came from if it does not answer."""
+    uri, source = tracking_uri_and_source(sweep, given)
+    if uri:
+        check_tracking_server(uri, source)
+    return uri
 
 
 def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
-    """Where to read the sweep's runs from: its tracking server, else its embedded store (see
-    `embedded_read_uri`). None when no run can have been recorded yet."""
-    return tracking_uri_of(sweep, given) or embedded_read_uri(sweep)
+    """Where to read the sweep's runs from: its tracking server (once it answers), else its embedded store
+    (see `embedded_read_uri`). None when no run can have been recorded yet."""
+    return answering_tracking_uri_of(sweep, given) or embedded_read_uri(sweep)
 
 
 def embedded_read_uri(sweep: Sweep) -> str | None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+from hiqc.environ import environment
 from hiqc.errors import fail
 from hiqc.schema import (
     ATTEMPTS_TAG,
@@ -49,6 +50,10 @@ VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflo
 PARAMS_PER_BATCH = 100
 MAX_FAILURE_LENGTH = 500
 RUNS_PAGE_SIZE = 1000
+# A tracking server a command is given is asked once before anything starts, without retries and for at
+# most this long: MLflow's own settings retry a request for minutes, which suits trials logging through a
+# server's hiccup, not a wrong or stopped server.
+ANSWER_TIMEOUT_S = 10
 
 
 def redact_uri(uri: str) -> str:
@@ -71,6 +76,38 @@ def client_for(tracking_uri: str):
     # MLflow prints a "View run at <tracking URI>" line when a run ends; the URI may hold credentials.
     os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
     return MlflowClient(tracking_uri=tracking_uri)
+
+
+def check_tracking_server(uri: str, source: str) -> None:
+    """Before anything starts: an http(s) tracking server at `uri` answers an MLflow request, else one line
+    naming `source` (the field, option or file the URI came from) and why."""
+    from mlflow.exceptions import MlflowException
+
+    if urlsplit(uri).scheme not in ("http", "https"):
+        return
+    quick = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": str(ANSWER_TIMEOUT_S)}
+    try:
+        with environment(quick):
+            client_for(uri).search_experiments(max_results=1)
+    except MlflowException as err:
+        fail(
+            f"{source}: no MLflow tracking server answers at {redact_uri(uri)} ({unanswered_reason(err)}); start "
+            f"one (`hiqc tracking serve`) or give the address of one that runs"
+        )
+
+
+def unanswered_reason(err: Exception) -> str:
+    """Why a request got no MLflow answer: for a request that failed, the error at the root of the exception
+    chain (MLflow's own message names the URL, with any credentials in it); for an answer that is not
+    MLflow's, the first sentence of MLflow's message (which names the endpoint, not the server)."""
+    cause = err
+    while cause.__cause__ or cause.__context__:
+        cause = cause.__cause__ or cause.__context__
+    if cause is err:
+        return str(err).strip().split(". ")[0].splitlines()[0]
+    if isinstance(cause, TimeoutError):
+        return f"no answer within {ANSWER_TIMEOUT_S} s"
+    return getattr(cause, "strerror", None) or str(cause)
 
 
 def experiment_id_for(client, name: str) -> str:

@@ -369,7 +369,12 @@ def test_compare_rejects_an_unknown_method(store, capsys):
             [],
             "no MLflow database at /nonexistent/mlflow.db",
         ),
-        ("unit-sweep", lambda store: "http://127.0.0.1:9", [], "cannot reach MLflow tracking server 127.0.0.1:9"),
+        (
+            "unit-sweep",
+            lambda store: "http://127.0.0.1:9",
+            [],
+            "tracking URI: no MLflow tracking server answers at http://127.0.0.1:9 (Connection refused)",
+        ),
         (
             "unit-sweep",
             lambda store: store,

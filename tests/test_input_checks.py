@@ -2,7 +2,10 @@
 number is read, non-empty hidden_dims, repeated YAML keys, and a storage path that cannot be written;
 each one line with exit status 2, nothing written."""
 
+import json
 import math
+import socket
+import time
 
 import pytest
 import yaml
@@ -145,3 +148,55 @@ def test_yaml_nesting_up_to_the_limit_and_an_alias_inside_its_own_collection():
     with pytest.raises(yaml.YAMLError, match="alias \\*a is inside the collection it names"):
         yaml_safe.load("x: &a [1, *a]")
 
+
+@pytest.fixture
+def silent_server():
+    """An address that accepts TCP connections and never answers: their handshakes complete in the
+    listening socket's backlog, and nothing reads them."""
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        yield "http://127.0.0.1:%d" % listener.getsockname()[1]
+
+
+def closed_port_url() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return "http://127.0.0.1:%d" % sock.getsockname()[1]
+
+
+def test_a_tracking_server_that_does_not_answer_is_one_line_before_anything_starts(capsys, tmp_path, silent_server):
+    """Every command that is given a tracking server asks it first: a closed port and a listener that
+    never answers are one line naming where the URI came from, within the check's timeout, with nothing
+    started or written."""
+    from orchestration.tracking import ANSWER_TIMEOUT_S
+
+    closed = closed_port_url()
+    storage = tmp_path / "sweeps"
+    # A sweep found by its name, whose record names the server it was tracked at.
+    (storage / "recorded").mkdir(parents=True)
+    (storage / "recorded" / "spec.yaml").write_text(spec_text(name="recorded"))
+    (storage / "recorded" / "sweep.json").write_text(json.dumps({"tracking_uri": closed}))
+    record = f"tracking_uri in {storage / 'recorded' / 'sweep.json'}"
+    spec = tmp_path / "tracked.yaml"
+    cases = [
+        (silent_server, ["sweep", "run", str(spec)], "mlflow.tracking_uri", "no answer within"),
+        (closed, ["sweep", "run", str(spec)], "mlflow.tracking_uri", "Connection refused"),
+        (closed, ["sweep", "run", str(spec), "--tracking-uri", closed], "--tracking-uri", "Connection refused"),
+        (closed, ["sweep", "resume", "recorded", "--storage", str(storage)], record, "Connection refused"),
+        (closed, ["sweep", "status", "recorded", "--storage", str(storage)], record, "Connection refused"),
+        (closed, ["report", "recorded", "--storage", str(storage)], record, "Connection refused"),
+        (closed, ["compare", "recorded", "--storage", str(storage), "--methods", "hiql,gcbc"], record, "refused"),
+        (silent_server, ["report", "--experiment", "x", "--tracking-uri", silent_server], "tracking URI", "no answer"),
+    ]
+    for uri, argv, source, reason in cases:
+        spec.write_text(spec_text(name="tracked", storage=str(storage), mlflow={"tracking_uri": uri}))
+        start = time.monotonic()
+        code, out, err = run(capsys, *argv)
+        assert time.monotonic() - start < ANSWER_TIMEOUT_S + 15, argv
+        assert code == 2 and out == "" and err.count("\n") == 1, (argv, out + err)
+        assert err.startswith(f"hiqc: error: {source}: no MLflow tracking server answers at {uri} ("), (argv, err)
+        assert reason in err, (argv, err)
+    # (The storage check before it made the sweep's directory, and wrote nothing there.)
+    assert list((storage / "tracked").iterdir()) == []
+    assert sorted(path.name for path in (storage / "recorded").iterdir()) == ["spec.yaml", "sweep.json"]
