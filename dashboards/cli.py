@@ -107,9 +107,11 @@ def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
                 "tracked elsewhere"
             )
         return args.experiment, args.tracking_uri, args.sweep
+    from orchestration.cli import checked_storage
     from orchestration.sweep_files import find_sweep, status_store_uri
 
-    record = find_sweep(args.name, Path(args.storage))
+    # The storage as given: a Path would turn s3://BUCKET/PREFIX into s3:/BUCKET/PREFIX.
+    record = find_sweep(args.name, checked_storage(args.storage))
     uri = status_store_uri(record, args.tracking_uri)
     if uri is None:
         fail(f"sweep {args.name!r} has recorded no run yet (nothing in {record.directory})")
@@ -117,16 +119,12 @@ def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
 
 
 def _add_source_arguments(parser: argparse.ArgumentParser) -> None:
-    from orchestration.spec import DEFAULT_STORAGE
+    from orchestration.cli import add_storage_option
 
     parser.add_argument(
         "name", nargs="?", default=None, help="the sweep's name: its runs are found from its record under --storage"
     )
-    parser.add_argument(
-        "--storage",
-        default=DEFAULT_STORAGE,
-        help=f"the directory holding the sweep's directory, as the spec's `storage` (default {DEFAULT_STORAGE})",
-    )
+    add_storage_option(parser)
     parser.add_argument(
         "--experiment",
         default=None,

@@ -25,6 +25,16 @@ def checked_storage(storage: str) -> str:
     return storage
 
 
+def add_storage_option(parser) -> None:
+    """`--storage`, where a command finds a sweep by its name (`hiqc sweep status`, `hiqc report`, ...)."""
+    parser.add_argument(
+        "--storage",
+        default=DEFAULT_STORAGE,
+        help=f"where the sweep's directory is, as the spec's `storage`: a directory or "
+        f"s3://BUCKET/PREFIX (default {DEFAULT_STORAGE})",
+    )
+
+
 def cmd_validate(args) -> int:
     from orchestration.status import print_trial_table
     from orchestration.sweep import load_spec
@@ -83,14 +93,6 @@ def add_subcommands(subparsers) -> None:
             "started for the sweep over an SQLite file in its directory)",
         )
 
-    def storage_option(parser):
-        parser.add_argument(
-            "--storage",
-            default=DEFAULT_STORAGE,
-            help=f"where the sweep's directory is, as the spec's `storage`: a directory or "
-            f"s3://BUCKET/PREFIX (default {DEFAULT_STORAGE})",
-        )
-
     def address_option(parser):
         parser.add_argument(
             "--address",
@@ -122,7 +124,7 @@ def add_subcommands(subparsers) -> None:
 
     status = commands.add_parser("status", help="show a sweep's runs by state (and its job, if submitted)")
     status.add_argument("name")
-    storage_option(status)
+    add_storage_option(status)
     tracking_option(status)
     status.set_defaults(func=cmd_status)
 
@@ -132,7 +134,7 @@ def add_subcommands(subparsers) -> None:
     ):
         parser = commands.add_parser(mode, help=help_text)
         parser.add_argument("name")
-        storage_option(parser)
+        add_storage_option(parser)
         address_option(parser)
         tracking_option(parser)
         parser.set_defaults(func=cmd_continue, mode=mode)

@@ -323,6 +323,16 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     assert report.returncode == 0, report.stdout + report.stderr
     assert "Runs: 2 expected; 1 used, 1 failed." in report.stdout, report.stdout
     assert (tmp_path / "report" / "report.html").is_file()
+    # By the sweep's name from the store, as `hiqc sweep status` finds it: its record names the server.
+    by_name = hiqc("report", "isolated", "--storage", storage, "--out", str(tmp_path / "by-name"), env=env)
+    assert by_name.returncode == 0, by_name.stdout + by_name.stderr
+    assert "Runs: 2 expected; 1 used, 1 failed." in by_name.stdout, by_name.stdout
+    assert (tmp_path / "by-name" / "report.html").is_file()
+    # The sweep has one method: comparing it with another one reads its runs, then says what it has.
+    compare = hiqc("compare", "isolated", "--storage", storage, "--methods", "gcbc,hiql", env=env)
+    assert compare.returncode == 2 and compare.stderr == (
+        "hiqc: error: method 'hiql' has no default runs in this sweep (methods: gcbc)\n"
+    ), compare.stdout + compare.stderr
 
 
 def test_local_storage_on_a_cluster_without_a_shared_disk_is_refused(tmp_path, isolated_cluster, services):
@@ -388,10 +398,9 @@ def test_storage_uri_that_cannot_be_reached_is_one_line_before_anything_starts(t
     )
     status, out, err = hiqc_here("sweep", "run", str(spec_path), capsys=capsys)
     assert status == 2 and "set mlflow.tracking_uri (or --tracking-uri)" in err and out == "", err
-    status, out, err = hiqc_here(
-        "sweep", "status", "nothing-here", "--storage", f"s3://{store.bucket}/s", capsys=capsys
-    )
-    assert status == 2 and f"no sweep named 'nothing-here' in s3://{store.bucket}/s" in err, err
+    for command in (["sweep", "status"], ["report"], ["compare", "--methods", "gcbc,hiql"]):
+        status, out, err = hiqc_here(*command, "nothing-here", "--storage", f"s3://{store.bucket}/s", capsys=capsys)
+        assert status == 2 and f"no sweep named 'nothing-here' in s3://{store.bucket}/s" in err, (command, err)
 
 
 def test_datasets_published_to_the_store_are_fetched_once_and_a_damaged_copy_is_replaced(
