@@ -93,12 +93,10 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
     tables) is the one the sweep was first run with."""
     from ray import tune
 
-    from orchestration.events import EventLog
+    from orchestration.events import RAY_SETTINGS, EventLog
 
     if not verbose:
-        # Ray's newer console output prints its experiment header and result paths whatever the verbosity;
-        # its older reporter prints nothing at verbosity 0, and the event log says what happens.
-        os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
+        os.environ.update(RAY_SETTINGS)
 
     resources = sweep.spec.resources
     trainable = tune.with_resources(

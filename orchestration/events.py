@@ -10,6 +10,18 @@ from ray.tune import Callback
 
 from orchestration.trainable import EVALUATED_METRIC
 
+# Ray Tune's settings with the event log, set in the driver before Tune starts.
+RAY_SETTINGS = {
+    # Ray's newer console output prints its experiment header and result paths whatever the verbosity;
+    # its older reporter prints nothing at verbosity 0, and the event log says what happens.
+    "RAY_AIR_NEW_OUTPUT": "0",
+    # Tune saves its experiment state whenever a trial has checkpointed `num_to_keep` times since the last
+    # save, and warns in three lines when such saves come within seconds of each other. That save is what
+    # keeps a killed driver at most one checkpoint behind (orchestration.driver.CHECKPOINTS_KEPT), so it is
+    # wanted however often trials checkpoint; 0 turns the warning off.
+    "TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S": "0",
+}
+
 
 def event_line(name: str, event: str, detail: str = "") -> str:
     return f"{time.strftime('%H:%M:%S')} {event:<12} {name}" + (f"  {detail}" if detail else "")

@@ -253,8 +253,9 @@ def token_in_env(cluster, monkeypatch):
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     """sweeps/smoke.yaml, reduced (two of its methods, one seed, a smaller dataset, tiny networks, fewer
-    steps), run as the README runs it: a local Ray and the embedded MLflow server. Yields (spec path,
-    sweep, its output)."""
+    steps), run as the README runs it: a local Ray and the embedded MLflow server. Its trials checkpoint
+    often enough for Tune to save its experiment state twice within seconds. Yields (spec path, sweep,
+    its output)."""
     tmp_path = tmp_path_factory.mktemp("smoke")
     smoke = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())
     # Two trials at a time on the local Ray's two CPUs: the method the report compares against, and HiQC.
@@ -263,7 +264,7 @@ def smoke(tmp_path_factory):
         methods=["gcbc", "hiqc"],
         seeds=[0],
         overrides=TINY_OVERRIDES,
-        training=TINY_TRAINING,
+        training={**TINY_TRAINING, "checkpoint_every": TINY_TRAINING["log_every"]},
         storage=str(tmp_path / "sweeps"),
         environments=[{**smoke["environments"][0], "episodes": 20, "episode_steps": 200}],
     )
@@ -340,7 +341,13 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
                 event,
                 result.stdout[-3000:],
             )
-    for ray_output in ("Trial status", "Configuration for experiment", "Checkpoint successfully created"):
+    # Nor Tune's three-line warning that its experiment state is saved often (the event log's settings).
+    for ray_output in (
+        "Trial status",
+        "Configuration for experiment",
+        "Checkpoint successfully created",
+        "Experiment state snapshotting",
+    ):
         assert ray_output not in result.stdout + result.stderr, ray_output
 
     status = hiqc("sweep", "status", "smoke", "--storage", str(tmp_path / "sweeps"), env=base_env())
