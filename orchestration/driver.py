@@ -94,10 +94,11 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
     tables) is the one the sweep was first run with."""
     from ray import tune
 
-    from orchestration.events import RAY_SETTINGS, EventLog
+    from orchestration.events import RAY_SETTINGS, EventLog, one_line_ray_logs
 
     if not verbose:
         os.environ.update(RAY_SETTINGS)
+        one_line_ray_logs()
 
     resources = sweep.spec.resources
     trainable = tune.with_resources(

@@ -4,6 +4,7 @@ tables are shown instead with `--verbose`."""
 
 from __future__ import annotations
 
+import logging
 import time
 
 from ray.tune import Callback
@@ -21,6 +22,23 @@ RAY_SETTINGS = {
     # wanted however often trials checkpoint; 0 turns the warning off.
     "TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S": "0",
 }
+
+
+class OneLineRecords(logging.Filter):
+    """Folds a log record of several lines into one: in the event log, a line is an event."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "\n" in message:
+            record.msg, record.args = " ".join(message.split()), None
+        return True
+
+
+def one_line_ray_logs() -> None:
+    """Ray's log records, one line each (Ray's loggers print through the handlers of its `ray` logger)."""
+    for handler in logging.getLogger("ray").handlers:
+        if not any(isinstance(existing, OneLineRecords) for existing in handler.filters):
+            handler.addFilter(OneLineRecords())
 
 
 def event_line(name: str, event: str, detail: str = "") -> str:
