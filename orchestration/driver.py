@@ -169,10 +169,10 @@ def deleted_checkpoints_stood_in(experiment: Path) -> Iterator[None]:
 def tune_storage(sweep: Sweep):
     """Tune's (storage_path, storage_filesystem) for the sweep: its directory, or its object-store path
     with the store's filesystem (whose endpoint every trial then uses)."""
-    from orchestration.storage import object_store
+    from orchestration.storage import tune_object_store
 
     if isinstance(sweep.directory, StoreLocation):
-        return sweep.directory.path, object_store()
+        return sweep.directory.path, tune_object_store()
     return str(sweep.directory), None
 
 

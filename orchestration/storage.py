@@ -25,6 +25,11 @@ ENDPOINT_VARIABLES = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
 CONNECT_TIMEOUT_S = 10.0
 REQUEST_TIMEOUT_S = 60.0
 STORE_ATTEMPTS = 3
+# Ray Tune's checkpoints and experiment state (in the trials and the driver) are read and written with this
+# many attempts, under AWS's standard backoff (random pauses, doubling up to 20 s): enough to ride out a
+# store restarted under a running sweep. With pyarrow's three, every retried trial's restore failed at once
+# while the store was down, each costing the trial one of its `max_failures` retries.
+TUNE_STORE_ATTEMPTS = 10
 # Drivers of object-store sweeps keep their lock here (the store has no file locks).
 DRIVER_LOCKS = Path("~/.cache/hiqc/driver-locks").expanduser()
 
@@ -61,22 +66,47 @@ def endpoint() -> str | None:
     return next((os.environ[name] for name in ENDPOINT_VARIABLES if os.environ.get(name)), None)
 
 
+def store_options(endpoint_url: str | None, attempts: int) -> dict:
+    """pyarrow's S3 filesystem options for the store at `endpoint_url` (AWS itself when None)."""
+    from pyarrow import fs
+
+    return {
+        "endpoint_override": endpoint_url,
+        "connect_timeout": CONNECT_TIMEOUT_S,
+        "request_timeout": REQUEST_TIMEOUT_S,
+        "retry_strategy": fs.AwsStandardS3RetryStrategy(max_attempts=attempts),
+    }
+
+
 @functools.lru_cache(maxsize=None)
 def filesystem_for(endpoint_url: str | None):
     from pyarrow import fs
 
-    return fs.S3FileSystem(
-        endpoint_override=endpoint_url,
-        connect_timeout=CONNECT_TIMEOUT_S,
-        request_timeout=REQUEST_TIMEOUT_S,
-        retry_strategy=fs.AwsStandardS3RetryStrategy(max_attempts=STORE_ATTEMPTS),
-    )
+    return fs.S3FileSystem(**store_options(endpoint_url, STORE_ATTEMPTS))
 
 
 def object_store():
-    """The pyarrow filesystem of the object store this process's environment names. Pickled (to Ray
-    Tune's trials), it carries the endpoint but no credentials: each node uses its own AWS chain."""
+    """The pyarrow filesystem of the object store this process's environment names."""
     return filesystem_for(endpoint())
+
+
+@functools.lru_cache(maxsize=None)
+def tune_filesystem_for(endpoint_url: str | None):
+    """The object store as Ray Tune's storage filesystem: patient (`TUNE_STORE_ATTEMPTS`), and pickled (to
+    the trials) as this call, because pyarrow's own pickle of an S3 filesystem drops its retry strategy.
+    It carries the endpoint but no credentials: each node uses its own AWS chain."""
+    from pyarrow import fs
+
+    class TuneObjectStore(fs.S3FileSystem):
+        def __reduce__(self):
+            return tune_filesystem_for, (endpoint_url,)
+
+    return TuneObjectStore(**store_options(endpoint_url, TUNE_STORE_ATTEMPTS))
+
+
+def tune_object_store():
+    """`tune_filesystem_for` the object store this process's environment names."""
+    return tune_filesystem_for(endpoint())
 
 
 @dataclasses.dataclass(frozen=True)

@@ -426,6 +426,36 @@ def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services
     assert not [name for name in result["left"] if name.endswith(".part")], result["left"]
 
 
+def test_tunes_object_store_reaches_the_trials_with_its_retries():
+    """Ray Tune's storage filesystem, pickled to a trial's process (another Python here), is rebuilt by
+    orchestration.storage with its many attempts: pyarrow's own pickle of an S3 filesystem drops its
+    retry strategy, and the trials would restore their checkpoints with three."""
+    import cloudpickle
+
+    from orchestration import storage
+
+    endpoint = f"http://127.0.0.1:{free_port()}"
+    show = (
+        "import pickle, sys\n"
+        "store = pickle.loads(sys.stdin.buffer.read())\n"
+        "build, args = store.__reduce__()\n"
+        "print(type(store).__name__, build.__module__, build.__qualname__, *args)\n"
+    )
+    rebuilt = subprocess.run(
+        [str(BIN / "python"), "-c", show],
+        input=cloudpickle.dumps(storage.tune_filesystem_for(endpoint)),
+        capture_output=True,
+        timeout=60,
+    )
+    assert rebuilt.returncode == 0, rebuilt.stderr.decode()[-2000:]
+    assert rebuilt.stdout.decode().split() == [
+        "TuneObjectStore",
+        "orchestration.storage",
+        "tune_filesystem_for",
+        endpoint,
+    ]
+
+
 def test_concurrent_fetches_on_one_node_copy_once(tmp_path):
     """Three fetchers at once, each opening the lock file itself (an flock belongs to an open file, so
     they exclude each other as trial processes do): one copies, the others find its file."""
