@@ -113,16 +113,21 @@ def restore_tune_checkpoint(directory: Path, runs: list[RunSpec]) -> None:
 class CheckpointReports:
     """The trial's checkpoint reports to Tune. A restored checkpoint resumes logging past the steps MLflow
     holds, so a checkpoint is reported only once every metric logged before it is stored. Training does
-    not wait for that: the report is made at the first callback that finds them stored. A run that saves
-    its next checkpoint while one is still waiting changes the files of the one waiting; only then does
-    the trial wait for the metrics, and it reports the directory as it is (each run's newest checkpoint,
-    all their metrics stored): a trial waits on tracking only when the server is a whole checkpoint
-    interval behind."""
+    not wait for that: the report is made at the first callback that finds them stored. When a run saves
+    its next checkpoint while a report still waits, the files of the waiting one change: it is dropped
+    for the newer one. Only when `DROPPED_AT_MOST` reports in a row were dropped (the server is that many
+    checkpoint intervals behind) does the trial wait for the metrics, and it reports the directory as it
+    is (each run's newest checkpoint, all their metrics stored). So a trial waits on tracking only
+    through an outage or a server that cannot keep up, and a trial killed meanwhile resumes from a
+    checkpoint at most that many intervals old."""
+
+    DROPPED_AT_MOST = 2
 
     def __init__(self, writer: MetricWriter, report: Callable[[dict], None]):
         self.writer = writer
         self.report = report  # reports the trial's directory as a checkpoint, with these metrics
         self.waiting: tuple[dict, int] | None = None  # (the report's metrics, the writer's mark at saving)
+        self.dropped = 0  # reports dropped since the last one made
 
     def saved(self, metrics: dict) -> None:
         """Every run that trained to a step has saved its checkpoint of that step."""
@@ -130,15 +135,21 @@ class CheckpointReports:
         self.poll()
 
     def files_changing(self) -> None:
-        """A run saved a checkpoint: the files of a waiting report are no longer those it was saved with."""
-        if self.waiting is not None:
-            self.writer.flush()
-            self.poll()
+        """A run saved a checkpoint: the files of a waiting report are no longer those it was saved with,
+        and the new files' metrics may not be stored yet (so a waiting report is made only after a flush)."""
+        if self.waiting is None:
+            return
+        if self.dropped < self.DROPPED_AT_MOST:
+            self.waiting = None
+            self.dropped += 1
+            return
+        self.writer.flush()
+        self.poll()
 
     def poll(self) -> None:
         if self.waiting is not None and self.writer.stored_through(self.waiting[1]):
             metrics, _ = self.waiting
-            self.waiting = None
+            self.waiting, self.dropped = None, 0
             self.report(metrics)
 
     def close(self) -> None:

@@ -107,6 +107,7 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     )
     # Tune's side: every reported checkpoint is kept (a copy, as Tune persists it), the last one restored.
     reports: list[tuple[dict, Path]] = []
+    ahead = []  # a run's checkpoint in a report whose step MLflow did not hold yet
 
     def report(metrics, checkpoint=None):
         if checkpoint is None:  # an evaluation's report, for the sweep's event log
@@ -114,6 +115,11 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
         kept = tmp_path / "tune" / f"report-{len(reports)}"
         shutil.copytree(checkpoint.path, kept)
         reports.append((metrics, kept))
+        by_key = {run.data.tags[RUN_KEY_TAG]: run.info.run_id for run in runs_of(store, sweep.experiment)}
+        for meta in kept.rglob("checkpoint.json"):
+            saved_at, key = json.loads(meta.read_text())["step"], meta.parent.parent.name
+            if saved_at not in steps(store, by_key[key], train_metric("total_loss")):
+                ahead.append((metrics["step"], key, saved_at))
 
     def last_checkpoint():
         return ray.tune.Checkpoint.from_directory(str(reports[-1][1])) if reports else None
@@ -125,8 +131,11 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     monkeypatch.setattr(hiqc.train, "train_seeds", crashing)
     with pytest.raises(RuntimeError, match="the worker was lost"):
         run_trial({TRIAL_KEY: trial.key}, runtime)
-    # One Tune checkpoint per checkpoint step, holding both seeds' checkpoints.
-    assert [metrics["step"] for metrics, _ in reports] == [500, 1000]
+    # Checkpoints are reported once their metrics are stored, a newer one in place of one still waiting (the
+    # scripted steps come faster than the store writes), the last one when the trial errors: each report
+    # holds both seeds' checkpoints.
+    reported = [metrics["step"] for metrics, _ in reports]
+    assert reported[-1] == 1000 and reported == sorted(set(reported)) and set(reported) <= {500, 1000}
     for _, kept in reports:
         saved = sorted(path.parent.parent.name for path in kept.rglob("checkpoint.json"))
         assert saved == sorted(run_spec.key for run_spec in trial.runs)
@@ -144,9 +153,11 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     for run_spec in trial.runs:
         assert resumed_steps(out, run_spec.key) == [1000]
     assert f"run {trial.runs[1].name} ({trial.runs[1].key}) diverged: loss became non-finite at step 1500" in out
-    # Once seed 1 diverged, each checkpoint step is reported as soon as seed 0 saved its own.
-    assert [metrics["step"] for metrics, _ in reports] == [500, 1000, 1500, 2000]
+    # Once seed 1 diverged, a checkpoint step is reported once seed 0 saved its own.
+    retried = [metrics["step"] for metrics, _ in reports][len(reported) :]
+    assert retried[-1] == 2000 and retried == sorted(set(retried)) and set(retried) <= {1500, 2000}
     assert reports[-1][0] == {"step": 2000, "mean_total_loss": 1.0 / 2000, "mean_overall_success": 0.5}
+    assert ahead == []  # no checkpoint was reported before its metrics were stored
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
     good, diverged = (runs[run_spec.key] for run_spec in trial.runs)
