@@ -46,6 +46,10 @@ EMBEDDED_ARTIFACTS = "artifacts"
 # With SQLAlchemy's default pool of 15, about 15 writes in flight each hold one and wait for a second until
 # the pool times them out. SQLite connections cost only a file handle: one per session, no pool.
 EMBEDDED_POOL = {"MLFLOW_SQLALCHEMYSTORE_POOLCLASS": "NullPool"}
+# The most trials at once that the embedded server (one process over SQLite) was measured keeping up with,
+# each logging every half second (bench/tracking_load.py; figures in docs/reliability.md). Past it, a sweep
+# should track to `hiqc tracking serve` on PostgreSQL.
+EMBEDDED_TRIALS_MEASURED = 64
 
 
 def check_ray_address(address: str, option: str) -> str:

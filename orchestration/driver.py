@@ -16,7 +16,7 @@ from pathlib import Path
 
 from hiqc.errors import fail
 from orchestration import cluster, datasets
-from orchestration.status import counted, print_states, run_states
+from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
 from orchestration.sweep import Sweep, generation_size
 from orchestration.sweep_files import (
@@ -268,6 +268,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         f"in {sweep.directory}",
         flush=True,
     )
+    if (warning := embedded_tracking_warning(sweep)) is not None:
+        print(warning, flush=True)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
     with (
         tracking_server(sweep, uri) as (trial_uri, server),

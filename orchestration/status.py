@@ -132,6 +132,21 @@ def counted(count: int, noun: str) -> str:
     return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
+def embedded_tracking_warning(sweep: Sweep) -> str | None:
+    """A warning when more trials may run at once than the embedded tracking server was measured with."""
+    if sweep.spec.mlflow.tracking_uri or isinstance(sweep.directory, StoreLocation):
+        return None
+    at_once = min(sweep.spec.max_concurrent_trials or len(sweep.trials), len(sweep.trials))
+    if at_once <= cluster.EMBEDDED_TRIALS_MEASURED:
+        return None
+    return (
+        f"warning: max_concurrent_trials: up to {at_once} trials at once, more than the "
+        f"{cluster.EMBEDDED_TRIALS_MEASURED} the embedded tracking server (SQLite) was measured with; above it "
+        f"their metrics reach MLflow late and checkpoints wait for them: set mlflow.tracking_uri to a "
+        f"`hiqc tracking serve` server on PostgreSQL, or lower max_concurrent_trials"
+    )
+
+
 def print_trial_table(sweep: Sweep) -> None:
     """What `hiqc sweep validate` shows: the sweep's shape, where it would run and track, its trials and
     the runs (seeds) each trains."""
@@ -164,6 +179,8 @@ def print_trial_table(sweep: Sweep) -> None:
         f"{evaluation}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; "
         f"retried up to {spec.max_failures} times"
     )
+    if (warning := embedded_tracking_warning(sweep)) is not None:
+        print(warning)
     width = max(len(run.name) for run in sweep.runs)
     print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
     for index, trial in enumerate(sweep.trials):

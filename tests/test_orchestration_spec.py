@@ -207,6 +207,26 @@ def test_validate_prints_the_count_and_a_table_of_trials(tmp_path, capsys):
     assert not (tmp_path / "sweeps").exists()
 
 
+def test_validate_warns_when_more_trials_may_run_than_the_embedded_server_was_measured_with(tmp_path, capsys):
+    many = with_fields(methods=["gcbc"], seeds=list(range(65)))
+    cases = {
+        "unset": (many, "up to 65 trials at once"),
+        "above": ({**many, "max_concurrent_trials": 65}, "up to 65 trials at once"),
+        "at": ({**many, "max_concurrent_trials": 64}, None),
+        "server": ({**many, "mlflow": {"tracking_uri": "http://127.0.0.1:5000"}}, None),
+        "grouped": ({**many, "seeds_per_trial": 2}, None),
+    }
+    for case, (fields, expected) in cases.items():
+        assert main(["sweep", "validate", str(write_spec(tmp_path, fields))]) == 0
+        warnings = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
+        if expected is None:
+            assert warnings == [], case
+        else:
+            (warning,) = warnings
+            assert warning.startswith(f"warning: max_concurrent_trials: {expected}, more than the 64 "), case
+            assert "set mlflow.tracking_uri to a `hiqc tracking serve` server on PostgreSQL" in warning
+
+
 @pytest.mark.parametrize(
     "seeds_per_trial,groups", [(1, [[0], [1], [2]]), (2, [[0, 1], [2]]), (3, [[0, 1, 2]]), (5, [[0, 1, 2]])]
 )
