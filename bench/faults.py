@@ -35,6 +35,7 @@ import secrets
 import signal
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -193,7 +194,7 @@ class Sweep:
 
     def wait_for_trigger(self) -> None:
         wait_until(
-            lambda: trained_to(self.bed, self.name) >= TRIGGER_STEP or self.driver.poll() is not None,
+            lambda: trained_to(self.bed, self.name) >= TRIGGER_STEP or not self.running(),
             SWEEP_TIMEOUT_S,
             f"sweep {self.name} to reach step {TRIGGER_STEP}",
             interval=1.0,
@@ -202,17 +203,23 @@ class Sweep:
             raise RuntimeError(f"sweep {self.name} ended before its fault: {self.output()[-3000:]}")
         self.struck_at = trained_to(self.bed, self.name)
 
+    def running(self) -> bool:
+        """Whether the driver still runs; an AssertionError if a Ray node died by itself meanwhile."""
+        self.bed.cluster.check_alive()
+        return self.driver.poll() is None
+
     def wait(self, deadline: float) -> None:
-        try:
-            self.exit_codes.append(self.driver.wait(max(1.0, deadline - time.monotonic())))
-        except subprocess.TimeoutExpired:
+        """Until the driver exits; past `deadline` it is hung, and stopped (Ctrl-C, then SIGKILL)."""
+        while self.running() and time.monotonic() < deadline:
+            time.sleep(1.0)
+        if self.driver.poll() is None:
             self.hung = True
             self.driver.send_signal(signal.SIGINT)
             try:
-                self.exit_codes.append(self.driver.wait(120))
+                self.driver.wait(120)
             except subprocess.TimeoutExpired:
                 self.driver.kill()
-                self.exit_codes.append(self.driver.wait())
+        self.exit_codes.append(self.driver.wait())
 
     def output(self) -> str:
         return "".join(log.read_text() for log in self.logs)
@@ -393,6 +400,8 @@ def measure(sweep: Sweep, wall_s: float) -> dict:
 
 def run_one(bed: Bed, number: int | None, steps: int, name: str) -> dict:
     """The sweep `name`: a baseline (number None) or one fault's, measured."""
+    # A node that died by itself (its runtime-env agent once exited as it started) would leave a sweep waiting.
+    bed.cluster.check_alive()
     if number == FULL_DISK:
         fill_worker_cache(bed)
     sweep = Sweep(bed, name, steps, max_failures=0 if number == FULL_DISK else MAX_FAILURES)
@@ -460,6 +469,8 @@ def main() -> None:
         parser.error(problem or "PostgreSQL's binaries are not installed; scripts/setup.sh installs them")
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+    # Stopped (SIGTERM), the bench still stops every part it started.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
     root = Path(tempfile.mkdtemp(prefix="hiqc-faults-"))
     print(f"cluster and logs in {root}", flush=True)
     bed = Bed(root)

@@ -420,6 +420,11 @@ class IsolatedCluster:
             capture_output=True,
         )
 
+    def check_alive(self) -> None:
+        """An AssertionError naming the node whose `ray start` has exited (its log's tail), if one has."""
+        for node in (self.head, self.worker):
+            assert node.process.poll() is None, f"the Ray node of {node.log} has exited: {node.log.read_text()[-3000:]}"
+
     def stop(self) -> None:
         self.worker.stop()
         self.head.stop()
