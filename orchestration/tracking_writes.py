@@ -20,6 +20,7 @@ unreachable server for long enough waits in `put`; it never drops a point.
 from __future__ import annotations
 
 import collections
+import itertools
 import threading
 import time
 from collections.abc import Callable
@@ -73,20 +74,15 @@ def pauses(tolerance_s: float):
 def retrying(call: Callable[[], T], what: str, tolerance_s: float = OUTAGE_TOLERANCE_S) -> T:
     """`call()`, sent again after each transient failure until `tolerance_s` has passed; then a one-line
     `TrackingUnavailable` naming `what`. A failure that is not transient is raised at once."""
-    for pause in pauses(tolerance_s):
+    for pause in itertools.chain(pauses(tolerance_s), [None]):  # None: the last attempt
         try:
             return call()
         except Exception as err:
             if not is_transient(err):
                 raise
             last = err
-        time.sleep(pause)
-    try:
-        return call()
-    except Exception as err:
-        if not is_transient(err):
-            raise
-        last = err
+        if pause is not None:
+            time.sleep(pause)
     reason = " ".join(str(last).split())[:300]
     raise TrackingUnavailable(
         f"the tracking server did not take {what} for {tolerance_s:.0f} s: {type(last).__name__}: {reason}"
