@@ -10,60 +10,47 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
-import shlex
 import shutil
 import signal
 import subprocess
-import tempfile
 from pathlib import Path
 
 import pytest
 import yaml
-from cluster_services import ObjectStore, Postgres, TrackingServer, postgres_bin
 from test_sweep_run import (
-    BIN,
     CLUSTER_TOKEN,
     POINTMAZE,
     SWEEP_TIMEOUT_S,
     TINY_OVERRIDES,
-    RayNode,
-    base_env,
-    free_port,
     hiqc,
     resumed_steps,
     runs_of,
     steps,
-    trial_worker_pid,
-    wait_for,
 )
 
+from bench.local_cluster import (
+    BIN,
+    IsolatedCluster,
+    ObjectStore,
+    Postgres,
+    TrackingServer,
+    backend_runs,
+    base_env,
+    free_port,
+    isolation_problem,
+    postgres_bin,
+    trial_worker_pid,
+    wait_until,
+)
 from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
 from orchestration.sweep import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
 STITCH = "pointmaze-medium-stitch-v0"
 ISOLATED = "isolated_node"
-HOME_CACHES = (Path("~/.ogbench").expanduser(), Path("~/.cache/hiqc").expanduser())
 KILLABLE = {"steps": 3000, "log_every": 250, "eval_every": 1000, "eval_episodes": 1, "checkpoint_every": 1000}
-
-
-def isolation_problem() -> str | None:
-    """Why a process cannot get its own mounts here, or None."""
-    if shutil.which("unshare") is None or os.geteuid() != 0:
-        return "needs root and unshare(1) for a worker node with its own mount namespace"
-    probe = tempfile.mkdtemp()
-    try:
-        done = subprocess.run(
-            ["unshare", "--mount", "--propagation", "private", "--", "mount", "-t", "tmpfs", "tmpfs", probe],
-            capture_output=True,
-            text=True,
-        )
-    finally:
-        os.rmdir(probe)
-    return (
-        None if done.returncode == 0 else f"unshare --mount / mount -t tmpfs not permitted here: {done.stderr.strip()}"
-    )
 
 
 def spec_text(name: str, **fields) -> str:
@@ -119,50 +106,25 @@ def isolated_cluster(tmp_path_factory, services_starting):
     none of the test's files: tmpfs covers pytest's whole temporary root and the home caches there."""
     if (problem := isolation_problem()) is not None:
         pytest.skip(problem)
-    for cache in HOME_CACHES:
-        cache.mkdir(parents=True, exist_ok=True)
-    hidden = [tmp_path_factory.getbasetemp(), *HOME_CACHES]
-    mounts = " && ".join(f"mount -t tmpfs tmpfs {shlex.quote(str(path))}" for path in hidden)
-    launcher = ("unshare", "--mount", "--propagation", "private", "--", "sh", "-c", f'{mounts} && exec "$@"', "sh")
-    logs = tmp_path_factory.mktemp("isolated-ray-logs")
-    token = CLUSTER_TOKEN
-    env = base_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token, **services_starting["store"].env)
-    gcs_port, dashboard_port = free_port(), free_port()
-    # (Its client server on a free port too: other Ray heads may run on this machine.)
-    head = RayNode(
-        [
-            "--head",
-            f"--port={gcs_port}",
-            "--dashboard-host=127.0.0.1",
-            f"--dashboard-port={dashboard_port}",
-            f"--ray-client-server-port={free_port()}",
-        ],
-        env,
-        logs / "head.log",
+    cluster = IsolatedCluster(
+        services_starting["store"].env,
+        CLUSTER_TOKEN,
+        tmp_path_factory.mktemp("isolated-ray-logs"),
+        hidden=[tmp_path_factory.getbasetemp()],
+        isolated=ISOLATED,
     )
-    try:
-        worker = RayNode(
-            [f"--address=127.0.0.1:{gcs_port}", "--num-gpus=1", f"--resources={json.dumps({ISOLATED: 1})}"],
-            env,
-            logs / "worker.log",
-            launcher=launcher,
-        )
-    except BaseException:
-        head.stop()
-        raise
     # The driver's scratch (a generated dataset before its upload) is hidden from the worker too.
     driver_tmp = tmp_path_factory.mktemp("driver-tmp")
     try:
         yield {
-            "gcs": f"127.0.0.1:{gcs_port}",
-            "dashboard": f"http://127.0.0.1:{dashboard_port}",
-            "token": token,
-            "env": {**env, "TMPDIR": str(driver_tmp)},
+            "gcs": cluster.gcs,
+            "dashboard": cluster.dashboard,
+            "token": cluster.token,
+            "env": {**cluster.env, "TMPDIR": str(driver_tmp)},
             "hidden": tmp_path_factory.getbasetemp(),
         }
     finally:
-        worker.stop()
-        head.stop()
+        cluster.stop()
 
 
 @pytest.fixture(scope="module")
@@ -178,29 +140,6 @@ def head_only_stitch(tmp_path_factory) -> Path:
 def trained_past(tracking_uri: str, run_name: str, step: int) -> bool:
     runs = [run for run in runs_of(tracking_uri, "isolated") if run.info.run_name == run_name]
     return bool(runs) and max(steps(tracking_uri, runs[0].info.run_id, STEPS_PER_SECOND_METRIC), default=0) > step
-
-
-def backend_runs(postgres: Postgres, experiment: str) -> dict[str, list[str]]:
-    """Run ids by run key, read straight from the PostgreSQL backend store."""
-    import sqlalchemy
-
-    engine = sqlalchemy.create_engine(
-        postgres.uri.replace("postgresql://", "postgresql+psycopg://"), connect_args={"password": postgres.password}
-    )
-    query = sqlalchemy.text(
-        "SELECT tags.value, runs.run_uuid FROM runs JOIN tags ON tags.run_uuid = runs.run_uuid "
-        "JOIN experiments ON experiments.experiment_id = runs.experiment_id "
-        "WHERE tags.key = :key AND experiments.name = :name"
-    )
-    try:
-        with engine.connect() as connection:
-            rows = connection.execute(query, {"key": RUN_KEY_TAG, "name": experiment}).all()
-    finally:
-        engine.dispose()
-    found: dict[str, list[str]] = {}
-    for key, run_id in rows:
-        found.setdefault(key, []).append(run_id)
-    return found
 
 
 def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, services, head_only_stitch, monkeypatch):
@@ -239,15 +178,15 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
         )
     try:
         # The trial's worker, found before the moment to kill it comes.
-        wait_for(
+        wait_until(
             lambda: trained_past(tracking.url, fetched.name, 0) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "the trial's first steps",
         )
-        worker = wait_for(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
+        worker = wait_until(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
         # Training past step 1000 means the checkpoint of step 1000 is in the object store (Tune uploads it
         # while the trial waits).
-        wait_for(
+        wait_until(
             lambda: trained_past(tracking.url, fetched.name, 1000) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
             "training past step 1000",
@@ -268,7 +207,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
-    assert {key: len(ids) for key, ids in backend_runs(postgres, "isolated").items()} == {
+    assert {key: len(ids) for key, ids in backend_runs(postgres, "isolated", RUN_KEY_TAG).items()} == {
         fetched.key: 1,
         missing.key: 1,
     }
@@ -440,6 +379,81 @@ def test_datasets_published_to_the_store_are_fetched_once_and_a_damaged_copy_is_
         datasets.on_this_node(str(location))
     assert "\n" not in str(err.value) and not (local / files[1].name).exists()
     assert not any(path.name.endswith(".part") for path in local.iterdir())
+
+
+def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services_starting, head_only_stitch):
+    """A node whose dataset cache is on a full filesystem (a tiny tmpfs in a mount namespace of its own): the
+    fetch fails with one line, the system's reason and the free space, and leaves no partial file."""
+    if (problem := isolation_problem()) is not None:
+        pytest.skip(problem)
+    from orchestration import datasets, storage
+
+    store = services_starting["store"]
+    location = storage.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
+    env = base_env(HOME=str(tmp_path / "home"), **store.env)
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in store.env.items():
+            patch.setenv(name, value)
+        datasets.publish(sorted(head_only_stitch.glob("*.npz")), location)
+    cache = tmp_path / "home" / ".cache" / "hiqc" / "datasets"  # the node cache under that HOME
+    cache.mkdir(parents=True)
+    fetch = (
+        "import json, os, sys\n"
+        "from orchestration.datasets import node_cache_for, on_this_node\n"
+        "from orchestration.storage import StoreLocation\n"
+        "try:\n"
+        "    on_this_node(sys.argv[1])\n"
+        "except Exception as err:\n"
+        "    left = sorted(os.listdir(node_cache_for(StoreLocation(sys.argv[1]))))\n"
+        "    print(json.dumps({'error': f'{type(err).__name__}: {err}', 'left': left}))\n"
+    )
+    done = subprocess.run(
+        ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c"]
+        + [f'mount -t tmpfs -o size=8k tmpfs {cache} && exec "$@"', "sh", str(BIN / "python"), "-c", fetch]
+        + [str(location)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0 and done.stdout, done.stdout + done.stderr
+    result = json.loads(done.stdout.splitlines()[-1])  # (after a line for each file that fitted)
+    error = result["error"]
+    assert error.startswith(f"HiqcError: dataset {location}: cannot be fetched into {cache}/"), error
+    full = r": No space left on device \([\d,]+ bytes free on the filesystem of the node's dataset cache\)$"
+    assert re.search(full, error), error
+    assert error.count("No space left") == 1 and "Errno" not in error, error
+    assert not [name for name in result["left"] if name.endswith(".part")], result["left"]
+
+
+def test_tunes_object_store_reaches_the_trials_with_its_retries():
+    """Ray Tune's storage filesystem, pickled to a trial's process (another Python here), is rebuilt by
+    orchestration.storage with its many attempts: pyarrow's own pickle of an S3 filesystem drops its
+    retry strategy, and the trials would restore their checkpoints with three."""
+    import cloudpickle
+
+    from orchestration import storage
+
+    endpoint = f"http://127.0.0.1:{free_port()}"
+    show = (
+        "import pickle, sys\n"
+        "store = pickle.loads(sys.stdin.buffer.read())\n"
+        "build, args = store.__reduce__()\n"
+        "print(type(store).__name__, build.__module__, build.__qualname__, *args)\n"
+    )
+    rebuilt = subprocess.run(
+        [str(BIN / "python"), "-c", show],
+        input=cloudpickle.dumps(storage.tune_filesystem_for(endpoint)),
+        capture_output=True,
+        timeout=60,
+    )
+    assert rebuilt.returncode == 0, rebuilt.stderr.decode()[-2000:]
+    assert rebuilt.stdout.decode().split() == [
+        "TuneObjectStore",
+        "orchestration.storage",
+        "tune_filesystem_for",
+        endpoint,
+    ]
 
 
 def test_concurrent_fetches_on_one_node_copy_once(tmp_path):
