@@ -9,8 +9,8 @@ import threading
 
 import pytest
 import yaml
-from cluster_services import wait_until
 
+from bench.local_cluster import wait_until
 from hiqc.environ import environment
 from hiqc.schema import ATTEMPTS_TAG, PROGRESS_METRIC, RUN_KEY_TAG, train_metric
 from orchestration.cluster import MlflowServer, free_port
