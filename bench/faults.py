@@ -21,7 +21,12 @@ metric and step against the training schedule), the runs left RUNNING after the 
 re-attaches (`hiqc.attempts`); from the driver's event log, Tune's retries; and the wall time beside
 the baseline's.
 
-    python -m bench.faults [--faults 1,5] [--steps 5000]
+Then, on the same cluster, trial-like writers (`bench/tracking_load.py`: 64 started together, each a
+`MetricWriter` and `CheckpointReports` as in a trial) log for two minutes against an embedded server
+(SQLite) and against the cluster's PostgreSQL one, at each log period: points lost and stored twice,
+failed requests, and what the training thread waited on logging.
+
+    python -m bench.faults [--faults 1,5] [--steps 5000] [--load-seconds 120] [--load-periods 0.5,5]
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ from pathlib import Path
 
 import yaml
 
-from bench import common
+from bench import common, tracking_load
 from bench.local_cluster import (
     BIN,
     IsolatedCluster,
@@ -56,6 +61,7 @@ from bench.local_cluster import (
     wait_until,
 )
 from hiqc.schema import ATTEMPTS_TAG, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC
+from orchestration.cluster import MlflowServer
 from orchestration.datasets import NODE_CACHE
 from orchestration.sweep import parse_spec
 from orchestration.tracking import git_commit
@@ -82,6 +88,8 @@ COLUMN_HEADERS = {
     "tune_retries": "Tune retries",
 }
 ACTOR_EXIT_TIMEOUT_S = 120
+# The tracking load: a wave of trials started together.
+LOAD_WRITERS = 64
 
 
 class Bed:
@@ -454,12 +462,35 @@ def as_expected(number: int | None, measured: dict, trial_runs: int) -> bool:
     )
 
 
+def tracking_load_rows(bed: Bed, seconds: float, periods: list[float]) -> list[dict]:
+    """`LOAD_WRITERS` aligned trial-like writers for `seconds` against an embedded server and the cluster's
+    PostgreSQL server, at each log period."""
+    embedded = MlflowServer(bed.root / "embedded-mlflow")
+    embedded.start()
+    rows = []
+    try:
+        embedded.wait_until_ready()
+        for period in periods:
+            for server, url in (("embedded (SQLite)", embedded.url), ("PostgreSQL", bed.tracking.url)):
+                rows.append({"server": server, **tracking_load.measure(url, LOAD_WRITERS, period, seconds, "aligned")})
+                print(f"tracking load: {json.dumps(rows[-1])}", flush=True)
+    finally:
+        embedded.stop()
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--faults", type=common.csv_list(int), default=list(FAULTS), help="which faults, e.g. 1,5 (default all)"
     )
     parser.add_argument("--steps", type=int, default=5000, help="gradient steps of each run")
+    parser.add_argument(
+        "--load-seconds", type=float, default=120.0, help="how long the tracking load runs (0: not measured)"
+    )
+    parser.add_argument(
+        "--load-periods", type=common.csv_list(float), default=[0.5, 5.0], help="the writers' log periods, in s"
+    )
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/faults.json)")
     args = parser.parse_args()
     unknown = sorted(set(args.faults) - set(FAULTS))
@@ -477,11 +508,13 @@ def main() -> None:
     # A baseline before the faults and one after: the machine's load drifts, and the extra wall time of a
     # fault is against their mean.
     plan = [("baseline", None), *((f"fault{number}", number) for number in args.faults), ("baseline-after", None)]
-    results = []
+    results, load = [], []
     try:
         for name, number in plan:
             results.append(run_one(bed, number, args.steps, name))
             print(f"{name}: {json.dumps(results[-1])}", flush=True)
+        if args.load_seconds > 0:
+            load = tracking_load_rows(bed, args.load_seconds, args.load_periods)
     finally:
         bed.stop()
     baseline_s = statistics.mean(result["wall_s"] for result in results if result["fault"] is None)
@@ -499,6 +532,8 @@ def main() -> None:
     for result in results:
         for failure in result["failures"]:
             print(f"{result['name']}: hiqc.failure = {failure}")
+    if load:
+        common.print_table(load, tracking_load.COLUMNS)
     payload = {
         "faults": {
             "sweep": {
@@ -518,13 +553,18 @@ def main() -> None:
             "results": [{k: v for k, v in result.items() if k != "driver_logs"} for result in results],
         }
     }
+    if load:
+        payload["tracking_load"] = {
+            "writers": LOAD_WRITERS,
+            "phase": "aligned",
+            "postgres_server_workers": 1,
+            "rows": load,
+        }
     path = Path(args.out) if args.out else common.RESULTS / "faults.json"
     # Other sections of the file (other benchmarks of the sweep system) are kept.
     kept = json.loads(path.read_text()) if path.is_file() else {}
     header = {"benchmark", "command", "time", "machine"}
-    path = common.write_results(
-        "faults", {**{k: v for k, v in kept.items() if k not in header and k != "faults"}, **payload}, path
-    )
+    path = common.write_results("faults", {**{k: v for k, v in kept.items() if k not in header}, **payload}, path)
     print(f"wrote {path}")
 
 
