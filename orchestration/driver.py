@@ -44,7 +44,8 @@ from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_tri
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
 # resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
-# a driver killed without warning leaves each trial at most one checkpoint behind its newest.
+# a driver killed without warning leaves each trial at most one checkpoint behind the newest it reported
+# (a trial reports one once its metrics are stored: orchestration.trainable.CheckpointReports).
 CHECKPOINTS_KEPT = 2
 GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
 

@@ -18,8 +18,8 @@ RAY_SETTINGS = {
     "RAY_AIR_NEW_OUTPUT": "0",
     # Tune saves its experiment state whenever a trial has checkpointed `num_to_keep` times since the last
     # save, and warns in three lines when such saves come within seconds of each other. That save is what
-    # keeps a killed driver at most one checkpoint behind (orchestration.driver.CHECKPOINTS_KEPT), so it is
-    # wanted however often trials checkpoint; 0 turns the warning off.
+    # keeps a killed driver at most one reported checkpoint behind (orchestration.driver.CHECKPOINTS_KEPT),
+    # so it is wanted however often trials checkpoint; 0 turns the warning off.
     "TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S": "0",
 }
 
