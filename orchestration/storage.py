@@ -93,7 +93,8 @@ def object_store():
 @functools.lru_cache(maxsize=None)
 def tune_filesystem_for(endpoint_url: str | None):
     """The object store as Ray Tune's storage filesystem: patient (`TUNE_STORE_ATTEMPTS`), and pickled (to
-    the trials) as this call, because pyarrow's own pickle of an S3 filesystem drops its retry strategy.
+    the trials) as this call, because pyarrow's own pickle of an S3 filesystem drops its retry strategy
+    (pyarrow 26.0; apache/arrow issue 47348).
     It carries the endpoint but no credentials: each node uses its own AWS chain."""
     from pyarrow import fs
 
