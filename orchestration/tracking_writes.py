@@ -13,8 +13,8 @@ value): a request that reached the server before its answer was lost stores noth
 run's points leave in the order they came, a step's points in one request, so what the server holds
 of a run is always a prefix of what the trial logged, in whole steps. `stored_through(mark)` tells
 when everything handed over before a `mark()` is stored, and `flush` waits for it: a trial reports a
-checkpoint only then, so a checkpoint never runs ahead of its metrics. The queue is bounded: a trial that outruns an
-unreachable server for long enough waits in `put`; it never drops a point.
+checkpoint only then, so a checkpoint never runs ahead of its metrics. The queue is bounded: a trial
+that outruns an unreachable server for long enough waits in `put`; it never drops a point.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from hiqc.errors import HiqcError
 
 # MLflow accepts at most this many metrics in one log_batch call.
 METRICS_PER_BATCH = 1000
-# Points held for the server at most, far more than a trial logs between two checkpoints: past it, `put` waits.
+# Points held for the server at most, far more than a trial logs between two checkpoints; past it, `put`
+# waits.
 QUEUE_CAPACITY = 200_000
 # How long one write keeps retrying an unreachable server before the trial fails (Tune then retries it
 # from its last checkpoint): long enough for a tracking server or its database to be restarted.
