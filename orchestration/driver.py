@@ -269,7 +269,7 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         f"in {sweep.directory}",
         flush=True,
     )
-    if (warning := embedded_tracking_warning(sweep)) is not None:
+    if (warning := embedded_tracking_warning(sweep, uri)) is not None:
         print(warning, flush=True)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
     with (

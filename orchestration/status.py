@@ -132,9 +132,10 @@ def counted(count: int, noun: str) -> str:
     return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
-def embedded_tracking_warning(sweep: Sweep) -> str | None:
-    """A warning when more trials may run at once than the embedded tracking server was measured with."""
-    if sweep.spec.mlflow.tracking_uri or isinstance(sweep.directory, StoreLocation):
+def embedded_tracking_warning(sweep: Sweep, tracking_uri: str | None) -> str | None:
+    """A warning when more trials may run at once than the embedded tracking server was measured with
+    (`tracking_uri`: the server the sweep tracks to, None for the embedded one)."""
+    if tracking_uri:
         return None
     at_once = min(sweep.spec.max_concurrent_trials or len(sweep.trials), len(sweep.trials))
     if at_once <= cluster.EMBEDDED_TRIALS_MEASURED:
@@ -179,7 +180,7 @@ def print_trial_table(sweep: Sweep) -> None:
         f"{evaluation}; at most {spec.max_concurrent_trials or 'as many as fit'} at once; "
         f"retried up to {spec.max_failures} times"
     )
-    if (warning := embedded_tracking_warning(sweep)) is not None:
+    if (warning := embedded_tracking_warning(sweep, spec.mlflow.tracking_uri)) is not None:
         print(warning)
     width = max(len(run.name) for run in sweep.runs)
     print(f"  {'trial':>5}  {'key':<16}  {'run':<{width}}  overrides")
