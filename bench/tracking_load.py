@@ -40,10 +40,10 @@ EXPERIMENT = "tracking-load"
 POINTMAZE = "pointmaze-medium-navigate-v0"
 
 
-def load_spec(writers: int) -> str:
+def load_spec(name: str, writers: int) -> str:
     return yaml.safe_dump(
         {
-            "name": EXPERIMENT,
+            "name": name,
             "methods": ["gcbc"],
             "environments": [{"id": POINTMAZE, "source": "generate", "episodes": 10, "episode_steps": 100}],
             "seeds": list(range(writers)),
@@ -165,7 +165,7 @@ def measure(url: str, writers: int, period: float, seconds: float, phase: str) -
 
     args = argparse.Namespace(period=period, seconds=seconds, phase=phase)
     name = f"{EXPERIMENT}-{writers}x{period:g}s-{phase}-{int(time.time())}"
-    spec_text = load_spec(writers).replace(f"name: {EXPERIMENT}", f"name: {name}")
+    spec_text = load_spec(name, writers)
     experiment_id = experiment_id_for(client_for(url), f"hiqc-{name}")
     processes = min(PROCESSES, writers)
     groups = [list(range(writers))[slot::processes] for slot in range(processes)]
