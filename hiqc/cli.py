@@ -38,6 +38,10 @@ def cmd_train(args) -> int:
     from hiqc.registry import parse_overrides, resolve
     from hiqc.train import train
 
+    if args.require_gpu:
+        from hiqc.devices import require_gpu
+
+        require_gpu("--require-gpu")
     overrides = parse_overrides(args.set)
     for key in ("dataset_dir", "steps", "eval_every", "eval_episodes", "seed"):
         value = getattr(args, key)
@@ -127,6 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int)
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     train.add_argument("--out", default=None, help="run directory (checkpoint, metrics.jsonl, config.json)")
+    train.add_argument(
+        "--require-gpu",
+        dest="require_gpu",
+        action="store_true",
+        help="refuse to start unless JAX's default backend is a GPU (a CPU-only JAX would train on the CPU)",
+    )
     train.set_defaults(func=cmd_train)
 
     data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)

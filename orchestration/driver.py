@@ -95,7 +95,7 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
     tables) is the one the sweep was first run with."""
     from ray import tune
 
-    from orchestration.events import RAY_SETTINGS, EventLog, one_line_ray_logs
+    from orchestration.events import RAY_SETTINGS, EventLog, NoRetryAfterRefusal, one_line_ray_logs
 
     if not verbose:
         os.environ.update(RAY_SETTINGS)
@@ -134,7 +134,8 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
             storage_filesystem=filesystem,
             failure_config=tune.FailureConfig(max_failures=sweep.spec.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=CHECKPOINTS_KEPT),
-            callbacks=[] if verbose else [EventLog(sweep.spec.max_failures)],
+            callbacks=[NoRetryAfterRefusal(sweep.spec.max_failures)]
+            + ([] if verbose else [EventLog(sweep.spec.max_failures)]),
             verbose=1 if verbose else 0,
         ),
     )

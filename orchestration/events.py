@@ -9,7 +9,7 @@ import time
 
 from ray.tune import Callback
 
-from orchestration.trainable import EVALUATED_METRIC
+from orchestration.trainable import EVALUATED_METRIC, NOT_RETRIED_METRIC
 
 # Ray Tune's settings with the event log, set in the driver before Tune starts.
 RAY_SETTINGS = {
@@ -82,3 +82,20 @@ class EventLog(Callback):
 
     def on_trial_error(self, iteration, trials, trial, **info):
         self.log(trial, "failed", f"after {trial.num_failures} failure{'s' * (trial.num_failures != 1)}")
+
+
+class NoRetryAfterRefusal(Callback):
+    """A trial that reports `NOT_RETRIED_METRIC` and then raises (it refused to train for a reason that a
+    retry on its node cannot change) errors for good. Tune decides on a retry when the error arrives, from
+    the trial's `max_failures`, and the report comes before the error. A trial started again (`hiqc sweep
+    rerun-failed`, after the node was fixed) gets the spec's `max_failures` back."""
+
+    def __init__(self, max_failures: int):
+        self.max_failures = max_failures
+
+    def on_trial_start(self, iteration, trials, trial, **info):
+        trial.max_failures = self.max_failures
+
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        if result.get(NOT_RETRIED_METRIC):
+            trial.max_failures = 0

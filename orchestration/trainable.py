@@ -6,8 +6,10 @@ set here applies before JAX initializes its backend. Every run trains in its own
 `<run key>/` in the trial's scratch directory, and a Tune checkpoint is that whole scratch directory:
 a retried or resumed trial gets its last one copied back, and every run resumes from its own
 checkpoint. A run whose loss goes NaN ends as FAILED (diverged) while the others train on, and
-the trial returns normally: retrying it would diverge again. Any other error ends all its runs as
-FAILED and is re-raised, and Tune retries the trial up to the spec's `max_failures`.
+the trial returns normally: retrying it would diverge again. A trial that asks for a GPU
+(`resources.gpu > 0`) where JAX sees none fails its runs at once with the reason and errors without a
+retry (on its node a retry would fail the same way). Any other error ends all its runs as FAILED and is
+re-raised, and Tune retries the trial up to the spec's `max_failures`.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ from orchestration.tracking_writes import CLIENT_REQUESTS, MetricWriter, Retryin
 GPU_MEMORY_HEADROOM = 0.9
 # In the result a trial reports to Tune once its runs are evaluated at a step (the sweep's event log).
 EVALUATED_METRIC = "evaluated_step"
+# In the result a trial reports just before it raises an error that a retry cannot change
+# (orchestration.events.NoRetryAfterRefusal).
+NOT_RETRIED_METRIC = "not_retried"
 GPU_MEMORY_VARIABLE = "XLA_PYTHON_CLIENT_MEM_FRACTION"
 # The one key of a Tune trial's config (its search space): the trial key.
 TRIAL_KEY = "trial_key"
@@ -220,6 +225,25 @@ def run_trial(config: dict, runtime: TrialRuntime) -> None:
         train_trial(trial, runtime, client, writer)
 
 
+def refuse_without_gpu(gpu_fraction: float, runs: list[TrackedRun]) -> None:
+    """Fail the runs and raise NoGpuError, not to be retried, unless JAX in this trial trains on a GPU."""
+    import ray
+    from ray import tune
+
+    from hiqc.devices import NoGpuError, node_name, require_gpu
+
+    # The node as the driver's own checks name one: its address in the cluster and its id.
+    node_id = ray.get_runtime_context().get_node_id()
+    address = next((node["NodeManagerAddress"] for node in ray.nodes() if node["NodeID"] == node_id), "?")
+    try:
+        require_gpu(f"resources.gpu {gpu_fraction:g}", node=f"{address} ({node_id[:8]}, host {node_name()})")
+    except NoGpuError as err:
+        for run in runs:
+            run.logger.fail(ERRORED_PREFIX + f"{type(err).__name__}: {err}")
+        tune.report({NOT_RETRIED_METRIC: 1})
+        raise
+
+
 def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWriter) -> None:
     from hiqc.train import TrainingDiverged, train_seeds
 
@@ -240,6 +264,8 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
             runs.append(TrackedRun(spec, logger))
     if not runs:
         return
+    if runtime.gpu_fraction > 0:
+        refuse_without_gpu(runtime.gpu_fraction, runs)
 
     # The scratch directory (Tune keeps the checkpoints, MLflow the metrics). One per trial key: an
     # attempt killed before it could clean up leaves it to the trial's next attempt to clear.

@@ -108,6 +108,19 @@ def test_missing_dataset_names_file_place_and_generate_command(capsys, tmp_path)
     assert code == 2 and "published OGBench data" in err
 
 
+def test_train_require_gpu_on_the_cpu_is_one_line_exit_2(capsys, tmp_path, pointmaze_dir):
+    """This machine has no GPU: the run is refused with JAX's version and backend and what to install."""
+    import jax
+
+    out_dir = tmp_path / "run"
+    argv = ["train", "--method", "gcbc", "--env", "pointmaze-medium-navigate-v0", "--dataset-dir", str(pointmaze_dir)]
+    code, out, err = run(capsys, *argv, "--out", str(out_dir), "--require-gpu")
+    assert code == 2 and out == "" and err.count("\n") == 1, out + err
+    assert err.startswith("hiqc: error: --require-gpu: on node ") and f"JAX {jax.__version__} " in err, err
+    assert "runs on its cpu backend, not a GPU" in err and "'.[gpu]'" in err and "'.[gpu-cuda13]'" in err, err
+    assert not out_dir.exists()
+
+
 def test_train_end_to_end_prints_success_and_writes_outputs(capsys, tmp_path, pointmaze_dir):
     out_dir = tmp_path / "run"
     code, out, err = run(

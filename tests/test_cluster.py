@@ -14,6 +14,7 @@ import re
 import secrets
 import shutil
 import signal
+import socket
 import subprocess
 from pathlib import Path
 
@@ -44,7 +45,14 @@ from bench.local_cluster import (
     trial_worker_pid,
     wait_until,
 )
-from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
+from hiqc.schema import (
+    ATTEMPTS_TAG,
+    EVAL_OVERALL_METRIC,
+    FAILURE_TAG,
+    RUN_KEY_TAG,
+    STEPS_PER_SECOND_METRIC,
+    train_metric,
+)
 from orchestration.sweep import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
@@ -162,7 +170,7 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
             {"id": POINTMAZE, "source": "generate", "episodes": 20, "episode_steps": 200},
             {"id": STITCH, "source": "directory", "directory": str(head_only_stitch)},
         ],
-        resources={"cpu": 1, "gpu": 0.5, "custom": {ISOLATED: 1}},
+        resources={"cpu": 1, "custom": {ISOLATED: 1}},
     )
     spec_path = tmp_path / "isolated.yaml"
     spec_path.write_text(text)
@@ -202,8 +210,6 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     assert f"running on Ray cluster at {isolated_cluster['gcs']}" in output
     (resumed, *_) = resumed_steps(output, fetched.key)
     assert 1000 <= resumed < KILLABLE["steps"]
-    # The memory share of a 0.5 GPU trial, printed by the trial's own process.
-    assert f"trial {fetched.name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.450" in output
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
@@ -272,6 +278,45 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     assert compare.returncode == 2 and compare.stderr == (
         "hiqc: error: method 'hiql' has no default runs in this sweep (methods: gcbc)\n"
     ), compare.stdout + compare.stderr
+
+
+def test_a_gpu_trial_where_jax_sees_no_gpu_fails_at_once_without_a_retry(
+    tmp_path, isolated_cluster, services, head_only_stitch
+):
+    """The worker node advertises a GPU (`ray start --num-gpus 1`) that JAX in its trials does not see (a
+    CPU-only JAX, as on a node without JAX's CUDA wheels): a trial with a fraction of it fails before it
+    trains, with one reason (the node, JAX's version and backend, what to install) and no retry."""
+    import jax
+
+    tracking = services["tracking"]
+    text = spec_text(
+        "no-gpu",
+        storage=f"s3://{services['store'].bucket}/sweeps",
+        max_failures=2,
+        mlflow={"tracking_uri": tracking.url},
+        environments=[{"id": STITCH, "source": "directory", "directory": str(head_only_stitch)}],
+        resources={"cpu": 1, "gpu": 0.25, "custom": {ISOLATED: 1}},
+    )
+    spec_path = tmp_path / "no-gpu.yaml"
+    spec_path.write_text(text)
+    (run_spec,) = parse_spec(text, "no-gpu").runs
+    result = hiqc("sweep", "run", str(spec_path), "--address", isolated_cluster["gcs"], env=isolated_cluster["env"])
+    output = result.stdout + result.stderr
+    assert result.returncode == 1, output[-6000:]
+    # The memory share of a 0.25 GPU trial, set (and printed) by the trial's process before the check.
+    assert f"trial {run_spec.name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.225" in output
+    assert " retried " not in output and re.search(
+        rf"failed +{re.escape(run_spec.name)}\S*  after 1 failure$", output, re.M
+    ), output[-6000:]
+    (run,) = runs_of(tracking.url, "no-gpu")
+    failure = run.data.tags[FAILURE_TAG]
+    assert run.info.status == "FAILED" and run.data.tags[ATTEMPTS_TAG] == "1", run.data.tags
+    node = rf"on node \S+ \([0-9a-f]{{8}}, host {re.escape(socket.gethostname())}\), "
+    assert re.match(rf"errored: NoGpuError: resources.gpu 0.25: {node}", failure), failure
+    assert f"JAX {jax.__version__} (jaxlib " in failure and "runs on its cpu backend, not a GPU" in failure, failure
+    assert "'.[gpu]'" in failure and "'.[gpu-cuda13]'" in failure, failure
+    assert "Traceback" not in failure and "\n" not in failure, failure
+    assert not steps(tracking.url, run.info.run_id, STEPS_PER_SECOND_METRIC)
 
 
 def test_local_storage_on_a_cluster_without_a_shared_disk_is_refused(tmp_path, isolated_cluster, services):
