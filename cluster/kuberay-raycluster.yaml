@@ -4,7 +4,9 @@
 #   kubectl apply -f cluster/kuberay-raycluster.yaml
 #   kubectl port-forward svc/hiqc-head-svc 8265:8265   then `hiqc sweep submit SPEC --address http://127.0.0.1:8265`
 #
-# Every pod installs this project with its gpu extra, from the checkout on the volume `hiqc-source`
+# Every pod installs this project with its gpu extra (JAX's CUDA 12 wheels, CUDA and cuDNN from pip, for
+# an NVIDIA driver 525 or newer on the nodes; for JAX's CUDA 13 wheels, a driver 580 or newer, write
+# [gpu-cuda13] instead of [gpu] in the install command), from the checkout on the volume `hiqc-source`
 # (a ReadOnlyMany claim holding the project, e.g. filled with `kubectl cp`), into a virtual
 # environment on the pod that sees Ray's own packages. The sweep's `storage` is an s3://BUCKET/PREFIX
 # (credentials from the pods' service account or AWS_* variables from a Secret), and its tracking

@@ -1,5 +1,6 @@
 # A Ray cluster on AWS for hiqc sweeps: a CPU head node (the sweep driver, no trials) and GPU worker
-# nodes, in Ray's image with Python 3.11 and CUDA. Every node installs this project with its gpu extra.
+# nodes, in Ray's image with Python 3.11 and CUDA. Every node installs this project with its gpu extra
+# (JAX's CUDA 12 wheels; see setup_commands for CUDA 13).
 #
 #   ray up cluster/ray-cluster.yaml             (from the project's root: file_mounts copy it)
 #   ray attach cluster/ray-cluster.yaml         then `hiqc sweep run SPEC` on the head
@@ -59,7 +60,9 @@ rsync_exclude:
   - "**/.venv"
   - "**/__pycache__"
 
-# The project with JAX's CUDA 12 wheels, on every node (the head too: it runs the driver).
+# The project with JAX's CUDA 12 wheels (the gpu extra: CUDA and cuDNN from pip, for an NVIDIA driver
+# 525 or newer), on every node (the head too: it runs the driver). For JAX's CUDA 13 wheels (a driver 580
+# or newer) write [gpu-cuda13] instead of [gpu]; `hiqc doctor --address HEAD:6379` checks every node.
 setup_commands:
   - pip install -q -e "/home/ray/hiqc[gpu]"
 

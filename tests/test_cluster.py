@@ -631,3 +631,15 @@ def test_cluster_configs_install_the_gpu_extra():
         mounted = {mount["name"] for mount in pod["containers"][0]["volumeMounts"]}
         assert {volume["name"] for volume in pod["volumes"]} == mounted == {"hiqc-source", "hiqc-venv"}
     assert spec["rayVersion"] == __import__("ray").__version__
+
+
+def test_cluster_configs_say_which_cuda_extra_they_install():
+    """Both configs install the gpu extra (JAX's CUDA 12 wheels) and name the CUDA 13 one, and both extras
+    are the project's, each bringing its JAX CUDA plugin."""
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert extras["gpu"][0].startswith("jax[cuda12]") and extras["gpu-cuda13"][0].startswith("jax[cuda13]")
+    for config in ("ray-cluster.yaml", "kuberay-raycluster.yaml"):
+        text = (REPO / "cluster" / config).read_text()
+        assert "CUDA 12 wheels" in text and "[gpu-cuda13] instead of [gpu]" in text, config
