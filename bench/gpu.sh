@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # Every benchmark on one CUDA machine in under 8 minutes, merged into bench/results/gpu.json.
 #
-#   pip install -e . "jax[cuda12]"     # once: the package and a CUDA build of jaxlib
 #   bash bench/gpu.sh                  # from the repository root
+#   PYTHON=.venv/bin/python bash bench/gpu.sh
+#
+# It runs against the Python on PATH (or $PYTHON) as it is and installs nothing: the project and a CUDA
+# build of JAX are installed first (scripts/setup.sh, with the gpu or gpu-cuda13 extra, a wheelhouse or
+# the node's own JAX: docs/cluster.md). It refuses with one line when JAX sees no GPU, and records the
+# device, the NVIDIA driver, JAX's version and its CUDA plugin first (bench.gpu_device).
 #
 # Each benchmark runs under its own time limit (the sum stays under 8 minutes, compilation included;
 # a rerun loads the compiled executables from the persistent cache and is faster); a benchmark that
@@ -11,10 +16,12 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
-if [[ "${SMOKE:-0}" == 1 ]]; then OUT=$(mktemp -d); else OUT=bench/results/gpu; fi
-mkdir -p "$OUT"
+"$PYTHON" -c "import hiqc, jax" 2>/dev/null \
+  || { echo "bench/gpu.sh: $PYTHON cannot import hiqc and jax; install the project first (scripts/setup.sh) or set PYTHON" >&2; exit 2; }
+if [[ "${SMOKE:-0}" == 1 ]]; then OUT=$(mktemp -d); device_args=(--allow-cpu); else OUT=bench/results/gpu; device_args=(); fi
 # Allocate GPU memory on demand, so peaks are real and the compile-cache trials (subprocesses) fit.
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+"$PYTHON" -m bench.gpu_device --out "$OUT/gpu_device.json" "${device_args[@]}" || exit 2
 
 if [[ "${SMOKE:-0}" == 1 ]]; then
   train_args=(--methods gcbc,hiql --paper-steps 1 --small-steps 2 --rounds 1 --seeds 1,2 --seed-methods gcbc --seed-steps 2 --rows 20000)
@@ -23,8 +30,6 @@ if [[ "${SMOKE:-0}" == 1 ]]; then
   scaling_args=(--method gcbc --batch 64,256 --width 64 --rows 20000 --seeds 1 --base 64,64,20000 --steps 2 --rounds 1)
   waste_args=(--methods gcbc,hiql)
 else
-  "$PYTHON" -c "import jax, sys; sys.exit(jax.devices()[0].platform != 'gpu')" \
-    || { echo "bench/gpu.sh needs a CUDA device visible to JAX (pip install -e . \"jax[cuda12]\")" >&2; exit 2; }
   train_args=(--paper-steps 200 --small-steps 1000 --rounds 3 --seeds 1,2,4,8 --seed-methods hiql,hiqc --seed-size paper --seed-steps 100)
   eval_args=(--maze-episodes 20 --manip-episodes 2 --manip-tasks 1,2,3,4,5 --workers 4,16)
   compile_args=(--methods hiql,hiqc --size paper)
@@ -54,7 +59,12 @@ from pathlib import Path
 
 out, seconds = Path(sys.argv[1]), int(sys.argv[2])
 names = ["train_throughput", "eval_throughput", "compile_cache", "scaling", "loss_waste"]
-merged = {"total_seconds": seconds, **{name: json.loads((out / f"{name}.json").read_text()) for name in names}}
+device = json.loads((out / "gpu_device.json").read_text())
+merged = {
+    **{key: device[key] for key in ("device", "device_count", "driver", "jax", "jaxlib", "cuda_plugin", "python")},
+    "total_seconds": seconds,
+    **{name: json.loads((out / f"{name}.json").read_text()) for name in names},
+}
 path = out / "gpu.json" if out.name != "gpu" else out.parent / "gpu.json"
 path.write_text(json.dumps(merged, indent=2) + "\n")
 print(f"wrote {path} ({seconds} s)")
