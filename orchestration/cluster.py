@@ -130,33 +130,52 @@ def check_trial_fits(cpu: float, gpu: float) -> None:
         )
 
 
+def node_label(node: dict) -> str:
+    """A node of `ray.nodes()` as the one-line errors name it: its address and the start of its id."""
+    return f"{node['NodeManagerAddress']} ({node['NodeID'][:8]})"
+
+
+def on_each_node(function, *args) -> list[tuple[dict, object]]:
+    """`function(*args)` as a Ray task (no CPU) pinned to each alive node: each node with its task's ref."""
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    task = ray.remote(num_cpus=0)(function)
+    nodes = [node for node in ray.nodes() if node["Alive"]]
+    return [
+        (
+            node,
+            task.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)).remote(*args),
+        )
+        for node in nodes
+    ]
+
+
+@contextlib.contextmanager
+def marker_in(directory: Path) -> Iterator[Path]:
+    """An empty file written in `directory` (created when missing) for the nodes to look for, removed after."""
+    directory.mkdir(parents=True, exist_ok=True)
+    marker = directory / f".node-check-{uuid.uuid4().hex}"
+    marker.write_text("")
+    try:
+        yield marker
+    finally:
+        marker.unlink(missing_ok=True)
+
+
 def check_nodes_see(directory: Path) -> None:
     """Before any trial starts: every alive node of the cluster sees the sweep's directory storage. The
     driver writes a marker there, and a task pinned to each node looks for it; a node that does not see
     it would lose its trials' datasets and checkpoints (Ray Tune keeps them in that storage)."""
     import ray
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    directory.mkdir(parents=True, exist_ok=True)
-    marker = directory / f".node-check-{uuid.uuid4().hex}"
-    marker.write_text("")
-    try:
-        sees = ray.remote(num_cpus=0)(os.path.isfile)
-        nodes = [node for node in ray.nodes() if node["Alive"]]
-        answers = ray.get(
-            [
-                sees.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)).remote(
-                    str(marker)
-                )
-                for node in nodes
-            ]
-        )
-    finally:
-        marker.unlink(missing_ok=True)
-    blind = [f"{node['NodeManagerAddress']} ({node['NodeID'][:8]})" for node, seen in zip(nodes, answers) if not seen]
+    with marker_in(directory) as marker:
+        tasks = on_each_node(os.path.isfile, str(marker))
+        answers = ray.get([ref for _, ref in tasks])
+    blind = [node_label(node) for (node, _), seen in zip(tasks, answers) if not seen]
     if blind:
         fail(
-            f"storage: {len(blind)} of the cluster's {len(nodes)} nodes do not see {directory.parent} "
+            f"storage: {len(blind)} of the cluster's {len(tasks)} nodes do not see {directory.parent} "
             f"(node {', '.join(blind)}); give storage an object-store URI s3://BUCKET/PREFIX (or a shared "
             f"filesystem mounted at the same path on every node)"
         )

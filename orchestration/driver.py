@@ -10,10 +10,10 @@ import fcntl
 import os
 import re
 import signal
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from hiqc.data.cache import unwritable_reason
 from hiqc.errors import fail
 from orchestration import cluster, datasets
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
@@ -64,13 +64,9 @@ def check_storage(sweep: Sweep, tracking_uri: str | None) -> None:
                 f"--tracking-uri)"
             )
         return
-    try:
-        sweep.directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=sweep.directory):
-            pass
-    except OSError as err:
+    if (reason := unwritable_reason(sweep.directory)) is not None:
         fail(
-            f"storage: cannot create or write the sweep directory {sweep.directory} ({err.strerror or err}); "
+            f"storage: cannot create or write the sweep directory {sweep.directory} ({reason}); "
             f"set storage (or --storage) to a writable directory"
         )
 

@@ -319,6 +319,62 @@ def test_a_gpu_trial_where_jax_sees_no_gpu_fails_at_once_without_a_retry(
     assert not steps(tracking.url, run.info.run_id, STEPS_PER_SECOND_METRIC)
 
 
+def doctor_lines(isolated_cluster, *options: str) -> tuple[int, list[str]]:
+    """`hiqc doctor --address` on the isolated cluster: its status and its lines."""
+    result = hiqc("doctor", "--address", isolated_cluster["gcs"], *options, env=isolated_cluster["env"])
+    lines = [line for line in result.stdout.splitlines() if line.startswith(("ok  ", "FAIL"))]
+    return result.returncode, lines
+
+
+def test_doctor_checks_every_node_of_the_cluster(tmp_path, isolated_cluster, services, monkeypatch):
+    """`hiqc doctor --address` runs the same checks on each node, as one Ray task pinned to it: all ok;
+    with the tracking server stopped, each node's tracking line names the server; with a storage directory
+    the worker does not see (its own mount namespace), the worker's storage line names that node."""
+    from ray.util.state import list_nodes
+
+    tracking = services["tracking"]
+    storage = f"s3://{services['store'].bucket}/doctor"
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN", isolated_cluster["token"])
+    nodes = list_nodes(address=isolated_cluster["dashboard"], detail=True)
+    (worker,) = [f"node {node.node_ip} ({node.node_id[:8]})" for node in nodes if ISOLATED in node.resources_total]
+    (head,) = [f"node {node.node_ip} ({node.node_id[:8]})" for node in nodes if ISOLATED not in node.resources_total]
+
+    status, lines = doctor_lines(isolated_cluster, "--storage", storage, "--tracking-uri", tracking.url)
+    assert status == 0 and not [line for line in lines if line.startswith("FAIL")], "\n".join(lines)
+    assert lines[0].startswith("ok    cluster: Ray token: accepted by the Ray cluster at "), lines[0]
+    checks = {}
+    for line in lines[1:]:
+        node, check = re.match(r"ok    (node \S+ \(\w+\)): (.+?): ", line).groups()
+        checks.setdefault(node, []).append(check)
+    assert set(checks) == {head, worker} and checks[head] == checks[worker], checks
+    for check in ("versions", "JAX devices", "MuJoCo", "OGBench dataset cache", "hiqc dataset cache"):
+        assert check in checks[worker], checks[worker]
+    assert f"storage {storage}" in checks[worker] and "tracking server" in checks[worker]
+    assert any(check.startswith("matmul on cpu:0") for check in checks[worker])
+
+    tracking.stop()
+    try:
+        status, lines = doctor_lines(isolated_cluster, "--tracking-uri", tracking.url)
+    finally:
+        tracking.start()
+    assert status == 1, "\n".join(lines)
+    failed = [line for line in lines if line.startswith("FAIL")]
+    assert len(failed) == 2 and {line.split(": tracking server: ")[0] for line in failed} == {
+        f"FAIL  {head}",
+        f"FAIL  {worker}",
+    }, failed
+    assert all(f"no MLflow tracking server answers at {tracking.url}" in line for line in failed), failed
+
+    hidden = tmp_path / "doctor-storage"  # under pytest's temporary root, which the worker does not see
+    status, lines = doctor_lines(isolated_cluster, "--storage", str(hidden))
+    assert status == 1, "\n".join(lines)
+    (failed,) = [line for line in lines if line.startswith("FAIL")]
+    assert failed.startswith(f"FAIL  {worker}: storage {hidden}: this node does not see the directory"), failed
+    assert f"ok    {head}: storage {hidden}: writable, the directory the driver writes" in lines, lines
+    tracking.wait_until_ready()
+
+
 def test_local_storage_on_a_cluster_without_a_shared_disk_is_refused(tmp_path, isolated_cluster, services):
     tracking = services["tracking"]
     storage = tmp_path / "sweeps"  # under pytest's temporary root, which the worker does not see

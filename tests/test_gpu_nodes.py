@@ -1,7 +1,7 @@
 """GPU nodes as users have them, checked on this CPU machine: an offline install from a wheelhouse (built
-for this machine's Python and platform, installed into a fresh venv with the network cut off), and
-`bench/gpu.sh`, which runs against the Python it is given and refuses on a machine where JAX sees no
-GPU, writing nothing."""
+for this machine's Python and platform, installed into a fresh venv with the network cut off), `hiqc
+doctor`'s one line for a cluster it cannot reach, and `bench/gpu.sh`, which runs against the Python it
+is given and refuses on a machine where JAX sees no GPU, writing nothing."""
 
 from __future__ import annotations
 
@@ -10,11 +10,12 @@ import platform
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from bench.local_cluster import BIN, isolation_problem
+from bench.local_cluster import BIN, free_port, isolation_problem
 
 REPO = Path(__file__).resolve().parent.parent
 # Kept between runs: a second build downloads only what changed.
@@ -129,6 +130,15 @@ def test_setup_refuses_a_directory_that_is_not_a_wheelhouse(tmp_path):
         f"setup: --wheelhouse {tmp_path} is not a wheelhouse (it has no 'extra' file); build one with "
         "scripts/wheelhouse.sh\n"
     ), done.stderr
+
+
+def test_doctor_with_an_address_where_nothing_answers_is_one_line_quickly():
+    address = f"127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    done = subprocess.run([str(BIN / "hiqc"), "doctor", "--address", address], capture_output=True, text=True)
+    assert time.monotonic() - started < 30
+    assert done.returncode == 2 and done.stdout == "" and done.stderr.count("\n") == 1, done.stdout + done.stderr
+    assert done.stderr.startswith(f"hiqc: error: --address: nothing answers at {address} (Connection refused)")
 
 
 def test_gpu_benchmark_refuses_in_one_line_where_jax_sees_no_gpu():

@@ -16,6 +16,11 @@ DATASET_TYPES = ("navigate", "stitch", "explore", "play", "noisy")
 DEFAULT_DATASET_DIR = Path("~/.ogbench/data").expanduser()
 
 
+def ogbench_cache() -> Path:
+    """OGBench's dataset cache: $OGBENCH_DATA_DIR, else ~/.ogbench/data."""
+    return Path(os.environ.get("OGBENCH_DATA_DIR", DEFAULT_DATASET_DIR)).expanduser()
+
+
 def domain_of(dataset_id: str) -> str:
     """The hyperparameter domain of a dataset id: the prefix before the first '-'."""
     return dataset_id.split("-", 1)[0]
@@ -71,7 +76,7 @@ def find_dataset_files(
     from hiqc.data import generate
 
     validate_dataset_id(dataset_id)
-    directory = Path(dataset_dir or os.environ.get("OGBENCH_DATA_DIR", DEFAULT_DATASET_DIR)).expanduser()
+    directory = Path(dataset_dir).expanduser() if dataset_dir else ogbench_cache()
     train, val = dataset_paths(dataset_id, directory)
     if not (train.exists() and val.exists()) and dataset_dir is None and download:
         # Trials starting together on one node download the dataset once: the others wait, then find it.
