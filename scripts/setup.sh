@@ -33,14 +33,6 @@ if [ -n "$wheelhouse" ]; then
   wheelhouse=$(cd "$wheelhouse" && pwd)
   pip_options=(--no-index --find-links "$wheelhouse")
   extras=$(cat "$wheelhouse/extra")
-else
-  missing=()
-  command -v chromium >/dev/null 2>&1 || missing+=(chromium)
-  compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null || missing+=(postgresql)
-  if [ ${#missing[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
-    (apt-get update -qq && apt-get install -y -qq "${missing[@]}" >/dev/null 2>&1) \
-      || echo "setup: could not install ${missing[*]}; the tests that need them will be skipped"
-  fi
 fi
 
 if [ "$system_jax" = 1 ]; then
@@ -61,6 +53,16 @@ if [ "$system_jax" = 1 ]; then
   [ "$extras" = test ] || extras=""
 else
   [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+fi
+
+if [ -z "$wheelhouse" ]; then
+  missing=()
+  command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+  compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null || missing+=(postgresql)
+  if [ ${#missing[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
+    (apt-get update -qq && apt-get install -y -qq "${missing[@]}" >/dev/null 2>&1) \
+      || echo "setup: could not install ${missing[*]}; the tests that need them will be skipped"
+  fi
 fi
 
 log=$(mktemp)

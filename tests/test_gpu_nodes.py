@@ -132,6 +132,22 @@ def test_setup_refuses_a_directory_that_is_not_a_wheelhouse(tmp_path):
     ), done.stderr
 
 
+def test_setup_use_system_jax_without_a_jax_to_keep_is_one_line(tmp_path):
+    python = offline_env()["PYTHON"]
+    has_jax = subprocess.run([python, "-s", "-c", "import jax"], capture_output=True).returncode == 0
+    if has_jax:
+        pytest.skip(f"{python} has a JAX of its own")
+    project = checkout_copy(tmp_path / "project")
+    env = {**offline_env(), "PYTHONNOUSERSITE": "1"}
+    done = subprocess.run(
+        ["bash", "scripts/setup.sh", "--use-system-jax"], cwd=project, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 2 and done.stderr == (
+        f"setup: --use-system-jax: {python} has no JAX to keep (import jax, jaxlib fails); install one or drop "
+        "the option\n"
+    ), done.stdout + done.stderr
+
+
 def test_doctor_with_an_address_where_nothing_answers_is_one_line_quickly():
     address = f"127.0.0.1:{free_port()}"
     started = time.monotonic()
