@@ -107,11 +107,12 @@ def storage_marker(storage: str | None):
     if not isinstance(root, Path):
         yield None
         return
-    try:
-        with cluster.marker_in(root) as marker:
-            yield str(marker)
-    except OSError:  # this machine cannot write it: each node's storage check says why, for that node
-        yield None
+    with contextlib.ExitStack() as stack:
+        try:
+            marker = str(stack.enter_context(cluster.marker_in(root)))
+        except OSError:  # this machine cannot write it: each node's storage check says why, for that node
+            marker = None
+        yield marker
 
 
 def cluster_lines(address: str, storage: str | None, tracking_uri: str | None) -> list[str]:
@@ -125,7 +126,7 @@ def cluster_lines(address: str, storage: str | None, tracking_uri: str | None) -
     try:
         where = connection.enter_context(cluster.ray_connection(address))
     except HiqcError as err:
-        return [Check("Ray token", False, str(err)).line(f"cluster {address}")]
+        return [Check("Ray token", False, str(err)).line("cluster")]
     lines = []
     with connection, storage_marker(storage) as marker:
         tasks = cluster.on_each_node(node_checks, storage, marker, tracking_uri)
