@@ -170,7 +170,8 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
             {"id": POINTMAZE, "source": "generate", "episodes": 20, "episode_steps": 200},
             {"id": STITCH, "source": "directory", "directory": str(head_only_stitch)},
         ],
-        resources={"cpu": 1, "custom": {ISOLATED: 1}},
+        # Evaluating beside the training, as a GPU trial does by default.
+        resources={"cpu": 1, "eval_in_background": True, "custom": {ISOLATED: 1}},
     )
     spec_path = tmp_path / "isolated.yaml"
     spec_path.write_text(text)
@@ -192,12 +193,14 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
             "the trial's first steps",
         )
         worker = wait_until(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
-        # Training past step 1000 means the checkpoint of step 1000 is in the object store (Tune uploads it
-        # while the trial waits).
+        # The driver's event for the checkpoint of step 1000 means it is in the object store (the trial
+        # uploads it before Tune hears of it). Metrics past step 1000 do not: the trial reports a checkpoint
+        # once its metrics are stored, and may still be uploading it when later metrics are.
+        checkpointed = re.compile(rf"checkpointed {re.escape(fetched.name)}\S*  step 1000$", re.M)
         wait_until(
-            lambda: trained_past(tracking.url, fetched.name, 1000) or driver.poll() is not None,
+            lambda: checkpointed.search(log.read_text()) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
-            "training past step 1000",
+            "the checkpoint of step 1000",
         )
         assert driver.poll() is None, log.read_text()[-6000:]
         os.kill(worker, signal.SIGKILL)
