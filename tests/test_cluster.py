@@ -14,6 +14,7 @@ import re
 import secrets
 import shutil
 import signal
+import socket
 import subprocess
 from pathlib import Path
 
@@ -44,7 +45,14 @@ from bench.local_cluster import (
     trial_worker_pid,
     wait_until,
 )
-from hiqc.schema import EVAL_OVERALL_METRIC, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC, train_metric
+from hiqc.schema import (
+    ATTEMPTS_TAG,
+    EVAL_OVERALL_METRIC,
+    FAILURE_TAG,
+    RUN_KEY_TAG,
+    STEPS_PER_SECOND_METRIC,
+    train_metric,
+)
 from orchestration.sweep import parse_spec
 
 REPO = Path(__file__).resolve().parent.parent
@@ -162,7 +170,8 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
             {"id": POINTMAZE, "source": "generate", "episodes": 20, "episode_steps": 200},
             {"id": STITCH, "source": "directory", "directory": str(head_only_stitch)},
         ],
-        resources={"cpu": 1, "gpu": 0.5, "custom": {ISOLATED: 1}},
+        # Evaluating beside the training, as a GPU trial does by default.
+        resources={"cpu": 1, "eval_in_background": True, "custom": {ISOLATED: 1}},
     )
     spec_path = tmp_path / "isolated.yaml"
     spec_path.write_text(text)
@@ -184,12 +193,14 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
             "the trial's first steps",
         )
         worker = wait_until(lambda: trial_worker_pid(isolated_cluster["dashboard"]), 60, "the trial's worker")
-        # Training past step 1000 means the checkpoint of step 1000 is in the object store (Tune uploads it
-        # while the trial waits).
+        # The driver's event for the checkpoint of step 1000 means it is in the object store (the trial
+        # uploads it before Tune hears of it). Metrics past step 1000 do not: the trial reports a checkpoint
+        # once its metrics are stored, and may still be uploading it when later metrics are.
+        checkpointed = re.compile(rf"checkpointed {re.escape(fetched.name)}\S*  step 1000$", re.M)
         wait_until(
-            lambda: trained_past(tracking.url, fetched.name, 1000) or driver.poll() is not None,
+            lambda: checkpointed.search(log.read_text()) or driver.poll() is not None,
             SWEEP_TIMEOUT_S,
-            "training past step 1000",
+            "the checkpoint of step 1000",
         )
         assert driver.poll() is None, log.read_text()[-6000:]
         os.kill(worker, signal.SIGKILL)
@@ -202,8 +213,6 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     assert f"running on Ray cluster at {isolated_cluster['gcs']}" in output
     (resumed, *_) = resumed_steps(output, fetched.key)
     assert 1000 <= resumed < KILLABLE["steps"]
-    # The memory share of a 0.5 GPU trial, printed by the trial's own process.
-    assert f"trial {fetched.name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.450" in output
 
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(tracking.url, "isolated")}
     assert set(runs) == {fetched.key, missing.key}
@@ -272,6 +281,101 @@ def test_sweep_on_a_cluster_without_a_shared_disk(tmp_path, isolated_cluster, se
     assert compare.returncode == 2 and compare.stderr == (
         "hiqc: error: method 'hiql' has no default runs in this sweep (methods: gcbc)\n"
     ), compare.stdout + compare.stderr
+
+
+def test_a_gpu_trial_where_jax_sees_no_gpu_fails_at_once_without_a_retry(
+    tmp_path, isolated_cluster, services, head_only_stitch
+):
+    """The worker node advertises a GPU (`ray start --num-gpus 1`) that JAX in its trials does not see (a
+    CPU-only JAX, as on a node without JAX's CUDA wheels): a trial with a fraction of it fails before it
+    trains, with one reason (the node, JAX's version and backend, what to install) and no retry."""
+    import jax
+
+    tracking = services["tracking"]
+    text = spec_text(
+        "no-gpu",
+        storage=f"s3://{services['store'].bucket}/sweeps",
+        max_failures=2,
+        mlflow={"tracking_uri": tracking.url},
+        environments=[{"id": STITCH, "source": "directory", "directory": str(head_only_stitch)}],
+        resources={"cpu": 1, "gpu": 0.25, "custom": {ISOLATED: 1}},
+    )
+    spec_path = tmp_path / "no-gpu.yaml"
+    spec_path.write_text(text)
+    (run_spec,) = parse_spec(text, "no-gpu").runs
+    result = hiqc("sweep", "run", str(spec_path), "--address", isolated_cluster["gcs"], env=isolated_cluster["env"])
+    output = result.stdout + result.stderr
+    assert result.returncode == 1, output[-6000:]
+    # The memory share of a 0.25 GPU trial, set (and printed) by the trial's process before the check.
+    assert f"trial {run_spec.name}: XLA_PYTHON_CLIENT_MEM_FRACTION=0.225" in output
+    assert " retried " not in output and re.search(
+        rf"failed +{re.escape(run_spec.name)}\S*  after 1 failure$", output, re.M
+    ), output[-6000:]
+    (run,) = runs_of(tracking.url, "no-gpu")
+    failure = run.data.tags[FAILURE_TAG]
+    assert run.info.status == "FAILED" and run.data.tags[ATTEMPTS_TAG] == "1", run.data.tags
+    node = rf"on node \S+ \([0-9a-f]{{8}}, host {re.escape(socket.gethostname())}\), "
+    assert re.match(rf"errored: NoGpuError: resources.gpu 0.25: {node}", failure), failure
+    assert f"JAX {jax.__version__} (jaxlib " in failure and "runs on its cpu backend, not a GPU" in failure, failure
+    assert "'.[gpu]'" in failure and "'.[gpu-cuda13]'" in failure, failure
+    assert "Traceback" not in failure and "\n" not in failure, failure
+    assert not steps(tracking.url, run.info.run_id, STEPS_PER_SECOND_METRIC)
+
+
+def doctor_lines(isolated_cluster, *options: str) -> tuple[int, list[str]]:
+    """`hiqc doctor --address` on the isolated cluster: its status and its lines."""
+    result = hiqc("doctor", "--address", isolated_cluster["gcs"], *options, env=isolated_cluster["env"])
+    lines = [line for line in result.stdout.splitlines() if line.startswith(("ok  ", "FAIL"))]
+    return result.returncode, lines
+
+
+def test_doctor_checks_every_node_of_the_cluster(tmp_path, isolated_cluster, services, monkeypatch):
+    """`hiqc doctor --address` runs the same checks on each node, as one Ray task pinned to it: all ok;
+    with the tracking server stopped, each node's tracking line names the server; with a storage directory
+    the worker does not see (its own mount namespace), the worker's storage line names that node."""
+    from ray.util.state import list_nodes
+
+    tracking = services["tracking"]
+    storage = f"s3://{services['store'].bucket}/doctor"
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN", isolated_cluster["token"])
+    nodes = list_nodes(address=isolated_cluster["dashboard"], detail=True)
+    (worker,) = [f"node {node.node_ip} ({node.node_id[:8]})" for node in nodes if ISOLATED in node.resources_total]
+    (head,) = [f"node {node.node_ip} ({node.node_id[:8]})" for node in nodes if ISOLATED not in node.resources_total]
+
+    status, lines = doctor_lines(isolated_cluster, "--storage", storage, "--tracking-uri", tracking.url)
+    assert status == 0 and not [line for line in lines if line.startswith("FAIL")], "\n".join(lines)
+    assert lines[0].startswith("ok    cluster: Ray token: accepted by the Ray cluster at "), lines[0]
+    checks = {}
+    for line in lines[1:]:
+        node, check = re.match(r"ok    (node \S+ \(\w+\)): (.+?): ", line).groups()
+        checks.setdefault(node, []).append(check)
+    assert set(checks) == {head, worker} and checks[head] == checks[worker], checks
+    for check in ("versions", "JAX devices", "MuJoCo", "OGBench dataset cache", "hiqc dataset cache"):
+        assert check in checks[worker], checks[worker]
+    assert f"storage {storage}" in checks[worker] and "tracking server" in checks[worker]
+    assert any(check.startswith("matmul on cpu:0") for check in checks[worker])
+
+    tracking.stop()
+    try:
+        status, lines = doctor_lines(isolated_cluster, "--tracking-uri", tracking.url)
+    finally:
+        tracking.start()
+    assert status == 1, "\n".join(lines)
+    failed = [line for line in lines if line.startswith("FAIL")]
+    assert len(failed) == 2 and {line.split(": tracking server: ")[0] for line in failed} == {
+        f"FAIL  {head}",
+        f"FAIL  {worker}",
+    }, failed
+    assert all(f"no MLflow tracking server answers at {tracking.url}" in line for line in failed), failed
+
+    hidden = tmp_path / "doctor-storage"  # under pytest's temporary root, which the worker does not see
+    status, lines = doctor_lines(isolated_cluster, "--storage", str(hidden))
+    assert status == 1, "\n".join(lines)
+    (failed,) = [line for line in lines if line.startswith("FAIL")]
+    assert failed.startswith(f"FAIL  {worker}: storage {hidden}: this node does not see the directory"), failed
+    assert f"ok    {head}: storage {hidden}: writable, the directory the driver writes" in lines, lines
+    tracking.wait_until_ready()
 
 
 def test_local_storage_on_a_cluster_without_a_shared_disk_is_refused(tmp_path, isolated_cluster, services):
@@ -586,3 +690,15 @@ def test_cluster_configs_install_the_gpu_extra():
         mounted = {mount["name"] for mount in pod["containers"][0]["volumeMounts"]}
         assert {volume["name"] for volume in pod["volumes"]} == mounted == {"hiqc-source", "hiqc-venv"}
     assert spec["rayVersion"] == __import__("ray").__version__
+
+
+def test_cluster_configs_say_which_cuda_extra_they_install():
+    """Both configs install the gpu extra (JAX's CUDA 12 wheels) and name the CUDA 13 one, and both extras
+    are the project's, each bringing its JAX CUDA plugin."""
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert extras["gpu"][0].startswith("jax[cuda12]") and extras["gpu-cuda13"][0].startswith("jax[cuda13]")
+    for config in ("ray-cluster.yaml", "kuberay-raycluster.yaml"):
+        text = (REPO / "cluster" / config).read_text()
+        assert "CUDA 12 wheels" in text and "[gpu-cuda13] instead of [gpu]" in text, config
