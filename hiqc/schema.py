@@ -30,6 +30,14 @@ GIT_COMMIT_TAG = "hiqc.git_commit"
 VERSIONS_TAG = "hiqc.versions"
 FAILURE_TAG = "hiqc.failure"
 ATTEMPTS_TAG = "hiqc.attempts"
+# What a run computes (orchestration/identity.py): a hash of its method, dataset and its content, resolved
+# config, seed and the `hiqc/` source; and the same without the source, for `reuse: any-code`.
+RUN_IDENTITY_TAG = "hiqc.identity"
+ANY_CODE_IDENTITY_TAG = "hiqc.identity_any_code"
+# On a run copied from a FINISHED run of the same identity instead of trained: JSON naming the source.
+REUSED_FROM_TAG = "hiqc.reused_from"
+# The accelerator (or `cpu`) a run trained on, as JAX names it: `hiqc sweep plan` reads its speed by it.
+DEVICE_TAG = "hiqc.device"
 # What makes an MLflow run an hiqc run: a run without all of them is counted, not used.
 IDENTITY_TAGS = (METHOD_TAG, ENV_TAG, SEED_TAG)
 # The variant of a run without grid values.

@@ -15,6 +15,7 @@ node's OGBench cache, also under a lock.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import json
@@ -22,8 +23,10 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from hiqc.errors import HiqcError, fail
+from hiqc.schema import DATASET_CONTEXT, DATASET_CONTEXT_TAG, DATASET_DIGEST_LENGTH
 from orchestration.spec import Environment
 from orchestration.storage import StoreLocation, is_object_store, write_text_atomically
 from orchestration.sweep import Sweep, generation_size
@@ -153,3 +156,53 @@ def file_error_reason(err: OSError, directory: Path) -> str:
         existing = next(path for path in (directory, *directory.parents) if path.exists())
         reason += f" ({shutil.disk_usage(existing).free:,} bytes free on the filesystem of the node's dataset cache)"
     return reason
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetRecord:
+    """What a run trained on, as an MLflow dataset input: the dataset id, where its files came from (a
+    JSON description) and a digest of their contents."""
+
+    name: str
+    source_type: str  # ogbench, generated or directory
+    source: str
+    digest: str
+
+    def as_input(self):
+        from mlflow.entities import Dataset, DatasetInput, InputTag
+
+        return DatasetInput(
+            Dataset(self.name, self.digest, self.source_type, self.source),
+            tags=[InputTag(DATASET_CONTEXT_TAG, DATASET_CONTEXT)],
+        )
+
+
+def dataset_record(
+    dataset_id: str, source_type: str, location: str, checksums: dict[str, str], **source: Any
+) -> DatasetRecord:
+    """The record of a dataset whose files (train and validation split) are in `location`, from their
+    SHA-256 checksums by file name."""
+    digest = hashlib.sha256(json.dumps(checksums, sort_keys=True).encode()).hexdigest()
+    description = json.dumps({"location": location, "files": sorted(checksums), **source}, sort_keys=True)
+    return DatasetRecord(dataset_id, source_type, description, digest[:DATASET_DIGEST_LENGTH])
+
+
+def records(sweep: Sweep) -> dict[str, DatasetRecord]:
+    """What each environment's runs train on (after the datasets are prepared), by dataset id."""
+    records = {}
+    for env in sweep.spec.environments:
+        location, files = checksums(sweep, env)
+        if env.source == "generate":
+            episodes, episode_steps = generation_size(env)
+            records[env.id] = dataset_record(
+                env.id,
+                "generated",
+                location,
+                files,
+                episodes=episodes,
+                episode_steps=episode_steps,
+                seed=env.data_seed,
+            )
+        else:
+            records[env.id] = dataset_record(env.id, env.source, location, files)
+    return records

@@ -16,9 +16,11 @@ from pathlib import Path
 
 from hiqc.errors import fail
 from orchestration import cluster, datasets
+from orchestration.identity import sweep_identities
+from orchestration.reuse import check_identities
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
-from orchestration.sweep import Sweep, generation_size
+from orchestration.sweep import Sweep
 from orchestration.sweep_files import (
     LOCK_FILE,
     MLFLOW_DIR,
@@ -30,13 +32,12 @@ from orchestration.sweep_files import (
     write_json,
 )
 from orchestration.tracking import (
-    DatasetRecord,
     client_for,
-    dataset_record,
     experiment_id_for,
     git_commit,
     redact_uri,
     settle_runs,
+    sweep_runs,
     without_credentials,
 )
 from orchestration.tracking_writes import RetryingClient
@@ -241,27 +242,6 @@ def run_sweep(
         return drive(sweep, mode, address, uri, commit, verbose)
 
 
-def dataset_records(sweep: Sweep) -> dict[str, DatasetRecord]:
-    """What each environment's runs train on (after the datasets are prepared), by dataset id."""
-    records = {}
-    for env in sweep.spec.environments:
-        location, checksums = datasets.checksums(sweep, env)
-        if env.source == "generate":
-            episodes, episode_steps = generation_size(env)
-            records[env.id] = dataset_record(
-                env.id,
-                "generated",
-                location,
-                checksums,
-                episodes=episodes,
-                episode_steps=episode_steps,
-                seed=env.data_seed,
-            )
-        else:
-            records[env.id] = dataset_record(env.id, env.source, location, checksums)
-    return records
-
-
 def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit: str | None, verbose: bool) -> int:
     """Run the sweep's trials, tracked at `uri` (None: an embedded server started here)."""
     print(
@@ -300,6 +280,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         # recorded once the sweep's trials have returned.
         client = RetryingClient(client_for(trial_uri))
         experiment_id = experiment_id_for(client, sweep.experiment)
+        identities = sweep_identities(sweep)
+        check_identities(sweep, sweep_runs(client, experiment_id, sweep.name), identities)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(
             trials={trial.key: trial for trial in sweep.trials},
@@ -310,7 +292,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
             gpu_fraction=sweep.spec.resources.gpu,
             eval_workers=eval_workers,
             eval_in_background=eval_in_background,
-            datasets=dataset_records(sweep),
+            datasets=datasets.records(sweep),
+            identities=identities,
             ray_logs=verbose,
         )
         errors: dict[str, str] = {}

@@ -31,6 +31,9 @@ from hiqc.schema import axis_value_label
 from orchestration.storage import storage_problem
 
 DEFAULT_STORAGE = "~/hiqc-sweeps"
+# Which earlier FINISHED runs a sweep takes instead of training (orchestration/identity.py): those of
+# the same identity, the `hiqc/` source included; of the same identity whatever the source; none.
+REUSE_POLICIES = ("library", "any-code", "never")
 RAY_BUILTIN_RESOURCES = ("cpu", "gpu", "memory", "object_store_memory")
 
 
@@ -186,6 +189,7 @@ class SweepSpec(StrictModel):
     # Copy every dataset into the sweep's storage through the driver, for workers without internet access
     # (generated datasets are always there).
     stage_datasets: bool = False
+    reuse: Literal[REUSE_POLICIES] = "library"
 
     @field_validator("storage")
     @classmethod

@@ -10,8 +10,6 @@ names it writes are those of `hiqc.schema`.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import os
 import subprocess
@@ -26,15 +24,14 @@ from hiqc.errors import fail
 from hiqc.schema import (
     ATTEMPTS_TAG,
     CONFIG_ARTIFACT,
-    DATASET_CONTEXT,
-    DATASET_CONTEXT_TAG,
-    DATASET_DIGEST_LENGTH,
+    DEVICE_TAG,
     ERRORED_PREFIX,
     EVAL_OVERALL_METRIC,
     EXPERIMENT_KIND_TAG,
     FAILURE_TAG,
     MODEL_TRAINING_KIND,
     PROGRESS_METRIC,
+    REUSED_FROM_TAG,
     RUN_KEY_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SOURCE_TAGS,
@@ -44,6 +41,8 @@ from hiqc.schema import (
     eval_metric,
     hiqc_tags,
 )
+from orchestration.datasets import DatasetRecord
+from orchestration.identity import Identity
 from orchestration.spec import has_credentials
 from orchestration.sweep import RunSpec
 from orchestration.tracking_writes import MetricWriter
@@ -131,35 +130,6 @@ def experiment_id_for(client, name: str) -> str:
     return experiment.experiment_id
 
 
-@dataclasses.dataclass(frozen=True)
-class DatasetRecord:
-    """What a run trained on, as an MLflow dataset input: the dataset id, where its files came from (a
-    JSON description) and a digest of their contents."""
-
-    name: str
-    source_type: str  # ogbench, generated or directory
-    source: str
-    digest: str
-
-    def as_input(self):
-        from mlflow.entities import Dataset, DatasetInput, InputTag
-
-        return DatasetInput(
-            Dataset(self.name, self.digest, self.source_type, self.source),
-            tags=[InputTag(DATASET_CONTEXT_TAG, DATASET_CONTEXT)],
-        )
-
-
-def dataset_record(
-    dataset_id: str, source_type: str, location: str, checksums: dict[str, str], **source: Any
-) -> DatasetRecord:
-    """The record of a dataset whose files (train and validation split) are in `location`, from their
-    SHA-256 checksums by file name."""
-    digest = hashlib.sha256(json.dumps(checksums, sort_keys=True).encode()).hexdigest()
-    description = json.dumps({"location": location, "files": sorted(checksums), **source}, sort_keys=True)
-    return DatasetRecord(dataset_id, source_type, description, digest[:DATASET_DIGEST_LENGTH])
-
-
 def git_commit(directory: Path) -> str:
     """The commit of the code in `directory`, with `-dirty` when tracked files have changed."""
 
@@ -186,8 +156,9 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def run_tags(run: RunSpec, commit: str) -> dict[str, str]:
+def run_tags(run: RunSpec, commit: str, identity: Identity | None = None) -> dict[str, str]:
     return {
+        **(identity.tags() if identity else {}),
         **SOURCE_TAGS,
         SOURCE_GIT_COMMIT_TAG: commit.removesuffix("-dirty"),
         ATTEMPTS_TAG: "1",
@@ -221,19 +192,27 @@ def runs_of_key(client, experiment_id: str, key: str) -> list:
     return sorted(runs, key=lambda run: (run.info.start_time, run.info.run_id))
 
 
-def the_run(client, experiment_id: str, run_spec: RunSpec, commit: str) -> tuple[Any, bool]:
+def the_run(client, experiment_id: str, run_spec: RunSpec, commit: str, identity: Identity | None = None):
     """The MLflow run of `run_spec`, and whether this call created it. There is only one: a create request
     sent again after its answer was lost, or two attempts of a run attaching at once, can leave a second
-    run of the key. The oldest is kept, by whoever sees them, and the others, still empty, are deleted."""
+    run of the key. The oldest is kept, by whoever sees them, and the others, still empty, are deleted.
+    A copy of a reused run that was never completed (orchestration.reuse) is deleted too: the run trains."""
     runs = runs_of_key(client, experiment_id, run_spec.key)
+    for run in [run for run in runs if is_unfinished_copy(run)]:
+        client.delete_run(run.info.run_id)
+        runs.remove(run)
     created = not runs
     if created:
-        client.create_run(experiment_id, run_name=run_spec.name, tags=run_tags(run_spec, commit))
+        client.create_run(experiment_id, run_name=run_spec.name, tags=run_tags(run_spec, commit, identity))
         runs = runs_of_key(client, experiment_id, run_spec.key)
     kept, *extra = runs
     for run in extra:
         client.delete_run(run.info.run_id)
     return kept, created
+
+
+def is_unfinished_copy(run) -> bool:
+    return REUSED_FROM_TAG in run.data.tags and run.info.status != "FINISHED"
 
 
 def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
@@ -287,11 +266,14 @@ class RunLogger:
         spec_text: str,
         commit: str,
         dataset: DatasetRecord | None = None,
+        identity: Identity | None = None,
+        device: str | None = None,
     ) -> "RunLogger":
         """Find the run's MLflow run by its key, or create it; make sure it holds the run's params, dataset and
         artifacts (a first attempt may have died in between) and, unless it is FINISHED, count the attempt
-        and mark it RUNNING."""
-        run, created = the_run(client, experiment_id, run_spec, commit)
+        and mark it RUNNING. `device` (JAX's name of the accelerator, or `cpu`) is recorded for each
+        attempt; `identity` on a run created here."""
+        run, created = the_run(client, experiment_id, run_spec, commit, identity)
         found = cls(
             client,
             writer,
@@ -309,6 +291,8 @@ class RunLogger:
             dataset=dataset,
             logged_dataset=bool(run.inputs and run.inputs.dataset_inputs),
         )
+        if device is not None:
+            client.set_tag(run.info.run_id, DEVICE_TAG, device)
         if created:
             return found
         if FAILURE_TAG in run.data.tags:

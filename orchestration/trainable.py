@@ -25,8 +25,10 @@ from pathlib import Path
 from hiqc.environ import environment
 from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, train_metric
 from orchestration import datasets
+from orchestration.datasets import DatasetRecord
+from orchestration.identity import Identity
 from orchestration.sweep import RunSpec, Trial
-from orchestration.tracking import DatasetRecord, RunLogger, client_for
+from orchestration.tracking import RunLogger, client_for
 from orchestration.tracking_writes import CLIENT_REQUESTS, MetricWriter, RetryingClient
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.
@@ -53,6 +55,7 @@ class TrialRuntime:
     eval_workers: int
     eval_in_background: bool
     datasets: dict[str, DatasetRecord] = dataclasses.field(default_factory=dict)  # by dataset id
+    identities: dict[str, Identity] = dataclasses.field(default_factory=dict)  # by run key
     # With `hiqc sweep run --verbose`: Ray's own log lines from the trial (each checkpoint it persists)
     # reach the driver; by default the driver's event log says the same in one line.
     ray_logs: bool = False
@@ -221,8 +224,11 @@ def run_trial(config: dict, runtime: TrialRuntime) -> None:
 
 
 def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWriter) -> None:
+    import jax
+
     from hiqc.train import TrainingDiverged, train_seeds
 
+    device = jax.devices()[0].device_kind
     runs = []
     for spec in trial.runs:
         logger = RunLogger.attach(
@@ -233,6 +239,8 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
             runtime.spec_text,
             runtime.commit,
             runtime.datasets.get(spec.env),
+            runtime.identities.get(spec.key),
+            device,
         )
         if logger.finished:
             print(f"run {spec.name} ({spec.key}): its MLflow run {logger.run_id} is already FINISHED", flush=True)

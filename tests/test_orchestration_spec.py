@@ -113,6 +113,7 @@ MALFORMED = [
         "mlflow.tracking_uri: expected an MLflow tracking server address",
     ),
     ("bad-name", with_fields(name="my sweep"), "name: String should match pattern"),
+    ("unknown-reuse", with_fields(reuse="always"), "reuse: Input should be 'library', 'any-code' or 'never'"),
 ]
 
 

@@ -19,8 +19,9 @@ from hiqc.schema import (
     train_metric,
     val_metric,
 )
+from orchestration.datasets import dataset_record
 from orchestration.sweep import parse_spec
-from orchestration.tracking import RunLogger, client_for, dataset_record, experiment_id_for
+from orchestration.tracking import RunLogger, client_for, experiment_id_for
 from orchestration.tracking_writes import MetricWriter
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
