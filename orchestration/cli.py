@@ -73,6 +73,30 @@ def cmd_submit(args) -> int:
     return submit_sweep(load_spec(args.spec), address, tracking_uri)
 
 
+def cmd_plan(args) -> int:
+    import json
+
+    from orchestration.plan import plan as plan_of
+    from orchestration.plan import print_plan
+    from orchestration.sweep import load_spec
+
+    tracking_uri = checked_tracking_uri(args.tracking_uri)
+    storage = checked_storage(args.storage) if args.storage else None
+    sweeps = [load_spec(path, storage) for path in args.specs]
+    figures = plan_of(sweeps, tracking_uri, args.device or this_device())
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    else:
+        print_plan(figures)
+    return 0
+
+
+def this_device() -> str:
+    import jax
+
+    return jax.devices()[0].device_kind
+
+
 def cmd_status(args) -> int:
     from orchestration.status import show_status
     from orchestration.sweep_files import find_sweep
@@ -115,6 +139,24 @@ def add_subcommands(subparsers) -> None:
         "keeps the choice it was run with)",
     )
     run.set_defaults(func=cmd_run)
+
+    plan = commands.add_parser(
+        "plan",
+        help="count the runs specs would train and reuse, and project their device-hours, starting nothing",
+    )
+    plan.add_argument("specs", nargs="+", metavar="SPEC", help="specs, as run one after another")
+    plan.add_argument(
+        "--storage", default=None, help="where the sweeps' directories are (default: each spec's own storage)"
+    )
+    tracking_option(plan)
+    plan.add_argument(
+        "--device",
+        default=None,
+        help="the device the trials train on, as JAX names it (`cpu`, `NVIDIA H100 80GB HBM3`; default: this "
+        "machine's), whose measured steps/s project the hours",
+    )
+    plan.add_argument("--json", action="store_true", help="print the plan's figures as JSON")
+    plan.set_defaults(func=cmd_plan)
 
     submit = commands.add_parser("submit", help="submit a sweep to a Ray cluster as a Ray Job and print the job id")
     submit.add_argument("spec")
