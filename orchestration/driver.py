@@ -17,10 +17,10 @@ from pathlib import Path
 from hiqc.errors import fail
 from orchestration import cluster, datasets
 from orchestration.identity import sweep_identities
-from orchestration.reuse import check_identities
+from orchestration.reuse import check_identities, stores_in_reach, take_finished
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
-from orchestration.sweep import Sweep
+from orchestration.sweep import Sweep, Trial
 from orchestration.sweep_files import (
     LOCK_FILE,
     MLFLOW_DIR,
@@ -91,9 +91,9 @@ def tracking_server(sweep: Sweep, uri: str | None) -> Iterator[tuple[str, cluste
         server.stop()
 
 
-def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
-    """A new Tuner (mode "run"), or the sweep's restored one, whose run config (the event log or Ray's
-    tables) is the one the sweep was first run with."""
+def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, trials: list[Trial]):
+    """A new Tuner of `trials` (mode "run"), or the sweep's restored one, whose run config (the event log or
+    Ray's tables) is the one the sweep was first run with; None when there is nothing to run."""
     from ray import tune
 
     from orchestration.events import RAY_SETTINGS, EventLog, one_line_ray_logs
@@ -119,10 +119,12 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
             resume_errored=mode == "rerun-failed",
             storage_filesystem=filesystem,
         )
+    if not trials:
+        return None
     names = TrialNames(sweep.trials)
     return tune.Tuner(
         trainable,
-        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in sweep.trials])},
+        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in trials])},
         tune_config=tune.TuneConfig(
             max_concurrent_trials=sweep.spec.max_concurrent_trials,
             reuse_actors=False,
@@ -182,10 +184,14 @@ def check_mode(sweep: Sweep, mode: str) -> None:
     from ray import tune
 
     storage_path, filesystem = tune_storage(sweep)
-    if mode == "run" and tune.Tuner.can_restore(f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem):
+    ran = (sweep.directory / RECORD_FILE).is_file() or tune.Tuner.can_restore(
+        f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem
+    )
+    if mode == "run" and ran:
         fail(
             f"sweep {sweep.name!r} already ran in {sweep.directory}; continue it with `hiqc sweep resume {sweep.name} "
-            f"--storage {sweep.directory.parent}` (or `rerun-failed`), or give the spec another name"
+            f"--storage {sweep.directory.parent}` (or `rerun-failed`), "
+            f"or give the spec another name"
         )
 
 
@@ -282,6 +288,7 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         experiment_id = experiment_id_for(client, sweep.experiment)
         identities = sweep_identities(sweep)
         check_identities(sweep, sweep_runs(client, experiment_id, sweep.name), identities)
+        take_finished(sweep, client, experiment_id, identities, stores_in_reach(sweep, uri), sweep.text, commit)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(
             trials={trial.key: trial for trial in sweep.trials},
@@ -304,7 +311,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
                 else contextlib.nullcontext()
             )
             with stand_ins:
-                results = make_tuner(sweep, runtime, mode, verbose).fit()
+                tuner = make_tuner(sweep, runtime, mode, verbose, trials_to_train(sweep, client, experiment_id))
+                results = tuner.fit() if tuner else []
             # A trial that errored for good fails all its runs.
             errors = {
                 run.key: error_reason(result.error)
@@ -330,6 +338,13 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         )
         return 1
     return 0
+
+
+def trials_to_train(sweep: Sweep, client, experiment_id: str) -> list[Trial]:
+    """The trials with a run not FINISHED in MLflow (not trained yet, nor copied from another sweep)."""
+    recorded = sweep_runs(client, experiment_id, sweep.name)
+    finished = {key for key, run in recorded.items() if run.info.status == "FINISHED"}
+    return [trial for trial in sweep.trials if any(run.key not in finished for run in trial.runs)]
 
 
 def error_reason(error: BaseException) -> str:

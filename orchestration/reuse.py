@@ -4,22 +4,45 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Iterator
 from typing import Any
 
 from hiqc.environ import environment
 from hiqc.errors import fail
-from hiqc.schema import ANY_CODE_IDENTITY_TAG, REUSED_FROM_TAG, RUN_IDENTITY_TAG
+from hiqc.schema import (
+    ANY_CODE_IDENTITY_TAG,
+    ATTEMPTS_TAG,
+    CONFIG_ARTIFACT,
+    DEVICE_TAG,
+    GIT_COMMIT_TAG,
+    REUSED_FROM_TAG,
+    RUN_IDENTITY_TAG,
+    SOURCE_GIT_COMMIT_TAG,
+    SPEC_ARTIFACT,
+    VERSIONS_TAG,
+)
 from orchestration import cluster
 from orchestration.identity import Identity
 from orchestration.status import QUICK_REQUESTS
 from orchestration.storage import StoreLocation
-from orchestration.sweep import Sweep
+from orchestration.sweep import RunSpec, Sweep
 from orchestration.sweep_files import MLFLOW_DIR
-from orchestration.tracking import RUNS_PAGE_SIZE, client_for, one_line, redact_uri
+from orchestration.tracking import (
+    PARAMS_PER_BATCH,
+    RUNS_PAGE_SIZE,
+    client_for,
+    is_unfinished_copy,
+    one_line,
+    redact_uri,
+    run_tags,
+    runs_of_key,
+)
 
 # Experiments one search asks for at once (MLflow's SQL stores put them in one IN clause).
 EXPERIMENTS_PER_SEARCH = 100
+# MLflow takes at most this many metric points in one log_batch request.
+METRICS_PER_BATCH = 1000
 
 
 def check_identities(sweep: Sweep, recorded: dict[str, Any], identities: dict[str, Identity]) -> None:
@@ -104,3 +127,95 @@ def sources_by_identity(sources: list[Source]) -> dict[tuple[str, str], Source]:
             if tag in source.run.data.tags:
                 by_identity.setdefault((tag, source.run.data.tags[tag]), source)
     return by_identity
+
+
+# Tags a copy keeps from its source: what computed it, not the sweep that takes it.
+PROVENANCE_TAGS = (
+    RUN_IDENTITY_TAG,
+    ANY_CODE_IDENTITY_TAG,
+    GIT_COMMIT_TAG,
+    SOURCE_GIT_COMMIT_TAG,
+    VERSIONS_TAG,
+    DEVICE_TAG,
+    ATTEMPTS_TAG,
+)
+
+
+def copy_run(source: Source, client, experiment_id: str, run: RunSpec, spec_text: str, commit: str) -> str:
+    """Copy `source` into the sweep's experiment as `run`'s MLflow run: its params, every metric's history
+    and its dataset input, with the tag naming it; returns the copy's run id. The source is only read. The
+    copy is marked FINISHED last, so one cut short never reads as finished (its trial deletes it and
+    trains the run instead: orchestration.tracking.the_run)."""
+    from mlflow.entities import DatasetInput, Metric, Param
+
+    reader = client_for(source.uri)
+    original = reader.get_run(source.run.info.run_id)
+    tags = {
+        **run_tags(run, commit),
+        **{tag: original.data.tags[tag] for tag in PROVENANCE_TAGS if tag in original.data.tags},
+        REUSED_FROM_TAG: json.dumps(
+            {
+                "store": redact_uri(source.uri),
+                "experiment_id": original.info.experiment_id,
+                "run_id": original.info.run_id,
+            },
+            sort_keys=True,
+        ),
+    }
+    copy = client.create_run(experiment_id, start_time=original.info.start_time, tags=tags, run_name=run.name)
+    run_id = copy.info.run_id
+    params = [Param(key, value) for key, value in sorted(original.data.params.items())]
+    for start in range(0, len(params), PARAMS_PER_BATCH):
+        client.log_batch(run_id, params=params[start : start + PARAMS_PER_BATCH])
+    for key in sorted(original.data.metrics):
+        history = [
+            Metric(key, m.value, m.timestamp, m.step) for m in reader.get_metric_history(original.info.run_id, key)
+        ]
+        for start in range(0, len(history), METRICS_PER_BATCH):
+            client.log_batch(run_id, metrics=history[start : start + METRICS_PER_BATCH])
+    inputs = original.inputs.dataset_inputs if original.inputs else []
+    if inputs:
+        client.log_inputs(run_id, datasets=[DatasetInput(item.dataset, item.tags) for item in inputs])
+    client.log_text(run_id, json.dumps(run.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
+    client.log_text(run_id, spec_text, SPEC_ARTIFACT)
+    client.set_terminated(run_id, "FINISHED", end_time=original.info.end_time)
+    return run_id
+
+
+def take_finished(
+    sweep: Sweep,
+    client,
+    experiment_id: str,
+    identities: dict[str, Identity],
+    stores: list[str],
+    spec_text: str,
+    commit: str,
+) -> int:
+    """Copy into the sweep's experiment, instead of training it, each run that has no MLflow run of its
+    own yet (or only a copy cut short) and whose identity has a FINISHED run in `stores`. Prints a
+    `reused` event per copy; a copy that cannot be completed is said in one line and its run trains.
+    Returns how many were copied."""
+    from orchestration.events import event_line
+
+    if sweep.spec.reuse == "never":
+        return 0
+    recorded = {run.key: runs_of_key(client, experiment_id, run.key) for run in sweep.runs}
+    wanted = [run for run in sweep.runs if all(is_unfinished_copy(found) for found in recorded[run.key])]
+    if not wanted:
+        return 0
+    sources = sources_by_identity(runs_in_reach(stores))
+    copied = 0
+    for run in wanted:
+        source = sources.get(identities[run.key].under(sweep.spec.reuse))
+        if source is None:
+            continue
+        try:
+            for cut_short in recorded[run.key]:
+                client.delete_run(cut_short.info.run_id)
+            copy_run(source, client, experiment_id, run, spec_text, commit)
+        except Exception as err:  # the store or server went away: the run trains instead
+            print(event_line(run.name, "not reused", f"{one_line(str(err))}; it trains instead"), flush=True)
+            continue
+        copied += 1
+        print(event_line(run.name, "reused", f"{source.label} ({redact_uri(source.uri)})"), flush=True)
+    return copied

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from hiqc.environ import environment
 from hiqc.errors import HiqcError
-from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG
+from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG, REUSED_FROM_TAG
 from orchestration import cluster
 from orchestration.progress import (
     Progress,
@@ -75,7 +75,12 @@ def print_states(
     now = time.time()
     progress = progress or {}
     counts = {state: sum(1 for s, _ in states.values() if s == state) for state in STATES}
-    summary = ", ".join(f"{count} {state}" for state, count in counts.items() if count or state in ALWAYS_COUNTED)
+    reused = sum(1 for s, run in states.values() if s == "finished" and REUSED_FROM_TAG in run.data.tags)
+    summary = ", ".join(
+        f"{count} {state}" + (f" ({reused} reused)" if state == "finished" and reused else "")
+        for state, count in counts.items()
+        if count or state in ALWAYS_COUNTED
+    )
     if progress:
         finish = projected_finish(
             [
@@ -104,12 +109,14 @@ def print_states(
     state_width = max(len("state"), *(len(state_label(state)) for state, _ in states.values()))
     print(
         f"  {'state':<{state_width}} {'run':<{width}} {'key':<16} {'step':>15} {'steps/s':>7} {'ETA':>6} "
-        f"{'success':>7} {'retries':>7}  failure"
+        f"{'success':>7} {'retries':>7}  failure or source"
     )
     for spec in sweep.runs:
         state, run = states[spec.key]
         success = run.data.metrics.get(EVAL_OVERALL_METRIC) if run else None
         failure = run.data.tags.get(FAILURE_TAG, "") if run else ""
+        if run and state == "finished" and REUSED_FROM_TAG in run.data.tags:
+            failure = f"reused from {reused_from_text(run.data.tags[REUSED_FROM_TAG])}"
         now_at = progress.get(spec.key)
         step = f"{now_at.step}/{now_at.total}" if now_at else ""
         speed = f"{now_at.steps_per_second:.0f}" if now_at and now_at.steps_per_second else ""
@@ -118,6 +125,11 @@ def print_states(
             f"{duration_text(eta_of(now_at, now)):>6} {'' if success is None else f'{success:.3f}':>7} "
             f"{retries(run):>7}  {failure}"
         )
+
+
+def reused_from_text(tag: str) -> str:
+    source = json.loads(tag)
+    return f"experiment {source['experiment_id']}, run {source['run_id']} ({source['store']})"
 
 
 def eta_of(progress: Progress | None, now: float) -> float | None:

@@ -64,8 +64,8 @@ def write_spec(tmp_path: Path, name: str, **fields) -> Path:
     return path
 
 
-def finished_run(tmp_path: Path, sweep_name: str, identity_tags: dict[str, str], status: str = "FINISHED") -> None:
-    """A run of an earlier sweep's embedded store, as its trial leaves it."""
+def finished_run(tmp_path: Path, sweep_name: str, identity_tags: dict[str, str], status: str = "FINISHED") -> str:
+    """A run of an earlier sweep's embedded store, as its trial leaves it; returns the store."""
     from mlflow import MlflowClient
     from mlflow.entities import Metric, Param
 
@@ -83,6 +83,7 @@ def finished_run(tmp_path: Path, sweep_name: str, identity_tags: dict[str, str],
         metrics=[Metric(STEPS_PER_SECOND_METRIC, 500.0, 0, 1000)],
     )
     client.set_terminated(run.info.run_id, status)
+    return f"sqlite:///{database}"
 
 
 def test_a_finished_run_in_reach_is_reused_and_its_speed_used(tmp_path, capsys):
