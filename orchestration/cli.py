@@ -50,7 +50,8 @@ def cmd_run(args) -> int:
 
     tracking_uri = checked_tracking_uri(args.tracking_uri)
     address = cluster.check_ray_address(args.address, "--address") if args.address else None
-    return run_sweep(load_spec(args.spec), "run", address, tracking_uri, verbose=args.verbose)
+    mode = "extend" if args.extend else "run"
+    return run_sweep(load_spec(args.spec), mode, address, tracking_uri, verbose=args.verbose)
 
 
 def cmd_continue(args) -> int:
@@ -137,6 +138,12 @@ def add_subcommands(subparsers) -> None:
         action="store_true",
         help="show Ray Tune's progress tables instead of one line per trial event (a resumed sweep "
         "keeps the choice it was run with)",
+    )
+    run.add_argument(
+        "--extend",
+        action="store_true",
+        help="grow a sweep that ran under this name with its edited spec (more seeds, methods, environments "
+        "or grid values): only runs of new identities train; runs it no longer lists leave its report",
     )
     run.set_defaults(func=cmd_run)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from hiqc.errors import fail
 from orchestration import cluster, datasets
 from orchestration.identity import sweep_identities
-from orchestration.reuse import check_identities, stores_in_reach, take_finished
+from orchestration.reuse import check_identities, follow_the_spec, stores_in_reach, take_finished
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
 from orchestration.sweep import Sweep, Trial
@@ -28,6 +28,7 @@ from orchestration.sweep_files import (
     SPEC_FILE,
     TUNE_DIR,
     answering_tracking_uri_of,
+    read_json,
     tracking_uri_of,
     write_json,
 )
@@ -109,7 +110,7 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
     )
     storage_path, filesystem = tune_storage(sweep)
     experiment = f"{storage_path}/{TUNE_DIR}"
-    if mode != "run" and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
+    if mode not in ("run", "extend") and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
         # Finished trials are kept, unfinished ones continue from their last checkpoints, and trials that
         # errored for good run again (from their last checkpoints) only when asked to.
         return tune.Tuner.restore(
@@ -121,7 +122,8 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
         )
     if not trials:
         return None
-    names = TrialNames(sweep.trials)
+    # An extension's trials get directories of their own beside those of the Tune experiment it follows.
+    names = TrialNames(sweep.trials, extensions_of(sweep))
     return tune.Tuner(
         trainable,
         param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in trials])},
@@ -187,10 +189,12 @@ def check_mode(sweep: Sweep, mode: str) -> None:
     ran = (sweep.directory / RECORD_FILE).is_file() or tune.Tuner.can_restore(
         f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem
     )
+    if mode == "extend" and not ran:
+        fail(f"--extend: sweep {sweep.name!r} never ran in {sweep.directory}; run it without --extend")
     if mode == "run" and ran:
         fail(
             f"sweep {sweep.name!r} already ran in {sweep.directory}; continue it with `hiqc sweep resume {sweep.name} "
-            f"--storage {sweep.directory.parent}` (or `rerun-failed`), "
+            f"--storage {sweep.directory.parent}` (or `rerun-failed`), grow it with `hiqc sweep run SPEC --extend`, "
             f"or give the spec another name"
         )
 
@@ -237,7 +241,8 @@ def run_sweep(
     commit: str | None = None,
     verbose: bool = False,
 ) -> int:
-    """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep;
+    """Run (mode "run"), grow ("extend": a finished sweep's edited spec, only runs of new identities train),
+    continue ("resume") or continue with the errored trials ("rerun-failed") a sweep;
     `verbose` shows Ray's tables instead of the one-line event log. Returns 0 when every run finished,
     1 otherwise."""
     check_storage(sweep, tracking_uri)
@@ -272,9 +277,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         (sweep.directory / SPEC_FILE).write_text(sweep.text)
         if server:
             server.wait_until_ready()
+        extensions = extensions_of(sweep) + (mode == "extend")
         write_json(
             sweep.directory / RECORD_FILE,
             {
+                "extensions": extensions,
                 "name": sweep.name,
                 "experiment": sweep.experiment,
                 "tracking_uri": without_credentials(uri) if uri else None,
@@ -287,6 +294,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         client = RetryingClient(client_for(trial_uri))
         experiment_id = experiment_id_for(client, sweep.experiment)
         identities = sweep_identities(sweep)
+        if mode == "extend":
+            follow_the_spec(sweep, client, experiment_id)
         check_identities(sweep, sweep_runs(client, experiment_id, sweep.name), identities)
         take_finished(sweep, client, experiment_id, identities, stores_in_reach(sweep, uri), sweep.text, commit)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
@@ -338,6 +347,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         )
         return 1
     return 0
+
+
+def extensions_of(sweep: Sweep) -> int:
+    """How many times the sweep was extended (its record)."""
+    return read_json(sweep.directory / RECORD_FILE).get("extensions", 0)
 
 
 def trials_to_train(sweep: Sweep, client, experiment_id: str) -> list[Trial]:

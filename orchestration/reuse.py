@@ -1,5 +1,6 @@
 """Runs a sweep takes instead of training them: a FINISHED run of the same identity
-(orchestration/identity.py) in reach, copied into the sweep's experiment (docs/tracking.md, "Reuse")."""
+(orchestration/identity.py) in reach, copied into the sweep's experiment; and the runs an extended
+sweep leaves (docs/tracking.md, "Reuse, and a sweep that grows")."""
 
 from __future__ import annotations
 
@@ -16,10 +17,12 @@ from hiqc.schema import (
     CONFIG_ARTIFACT,
     DEVICE_TAG,
     GIT_COMMIT_TAG,
+    LEFT_SWEEP_TAG,
     REUSED_FROM_TAG,
     RUN_IDENTITY_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SPEC_ARTIFACT,
+    SWEEP_TAG,
     VERSIONS_TAG,
 )
 from orchestration import cluster
@@ -37,6 +40,7 @@ from orchestration.tracking import (
     redact_uri,
     run_tags,
     runs_of_key,
+    sweep_runs,
 )
 
 # Experiments one search asks for at once (MLflow's SQL stores put them in one IN clause).
@@ -219,3 +223,18 @@ def take_finished(
         copied += 1
         print(event_line(run.name, "reused", f"{source.label} ({redact_uri(source.uri)})"), flush=True)
     return copied
+
+
+def follow_the_spec(sweep: Sweep, client, experiment_id: str) -> None:
+    """An extended sweep's runs are those of its spec now: a run it no longer asks for leaves the sweep
+    (its `hiqc.sweep` tag becomes `hiqc.left_sweep`), and one that left comes back when asked for again."""
+    keys = {run.key for run in sweep.runs}
+    for key, found in sweep_runs(client, experiment_id, sweep.name).items():
+        if key not in keys:
+            client.set_tag(found.info.run_id, LEFT_SWEEP_TAG, sweep.name)
+            client.delete_tag(found.info.run_id, SWEEP_TAG)
+    for key in keys:
+        for found in runs_of_key(client, experiment_id, key):
+            if found.data.tags.get(LEFT_SWEEP_TAG) == sweep.name:
+                client.set_tag(found.info.run_id, SWEEP_TAG, sweep.name)
+                client.delete_tag(found.info.run_id, LEFT_SWEEP_TAG)

@@ -65,15 +65,16 @@ class TrialNames:
     """Tune's names for the trials (its tables, its directories), from their trial keys: the search space
     holds only the keys. Pickled into the Tune state, so it holds nothing secret."""
 
-    def __init__(self, trials: tuple[Trial, ...]):
+    def __init__(self, trials: tuple[Trial, ...], extension: int = 0):
         self.names = {trial.key: trial.name for trial in trials}
+        self.extension = extension  # which extension of the sweep this Tune experiment runs (0: its first run)
 
     def trial_name(self, tune_trial) -> str:
         return self.names[tune_trial.config[TRIAL_KEY]]
 
     def dirname(self, tune_trial) -> str:
         key = tune_trial.config[TRIAL_KEY]
-        return f"{self.names[key].replace('/', '_')}_{key[:8]}"
+        return f"{self.names[key].replace('/', '_')}_{key[:8]}" + (f"_e{self.extension}" if self.extension else "")
 
 
 @dataclasses.dataclass

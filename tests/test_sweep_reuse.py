@@ -146,3 +146,41 @@ def test_a_copy_cut_short_is_never_finished_and_its_run_trains(tmp_path, capsys)
     attached, created = the_run(client_for(store), experiment_id, run, "test", identities[run.key])
     assert created and REUSED_FROM_TAG not in attached.data.tags
     assert [found.info.run_id for found in MlflowClient(store).search_runs([experiment_id])] == [attached.info.run_id]
+
+
+@pytest.mark.slow
+def test_an_extended_sweep_trains_exactly_its_new_seed(tmp_path):
+    spec_path = write_spec(tmp_path, "growing", environments=[GENERATED], seeds=[0])
+    never = hiqc("sweep", "run", str(spec_path), "--extend", env=base_env())
+    assert never.returncode == 2 and never.stderr.count("\n") == 1, never.stderr
+    assert "--extend: sweep 'growing' never ran in" in never.stderr
+    ran = hiqc("sweep", "run", str(spec_path), env=base_env())
+    assert ran.returncode == 0, ran.stdout[-4000:] + ran.stderr[-4000:]
+    sweep = load_spec(spec_path)
+    (first,) = runs_of(store_of(sweep), "growing")
+
+    spec_path = write_spec(tmp_path, "growing", environments=[GENERATED], seeds=[0, 1])
+    again = hiqc("sweep", "run", str(spec_path), env=base_env())
+    assert again.returncode == 2 and "hiqc sweep run SPEC --extend" in again.stderr, again.stderr
+    extended = hiqc("sweep", "run", str(spec_path), "--extend", env=base_env())
+    output = extended.stdout + extended.stderr
+    assert extended.returncode == 0, output[-6000:]
+    grown = load_spec(spec_path)
+    started = re.findall(r"^\d\d:\d\d:\d\d started +(\S+)$", output, re.MULTILINE)
+    assert started == [run.name for run in grown.runs if run.seed == 1], output
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store_of(grown), "growing")}
+    assert set(runs) == {run.key for run in grown.runs} and all(r.info.status == "FINISHED" for r in runs.values())
+    assert runs[first.data.tags[RUN_KEY_TAG]].info.end_time == first.info.end_time  # untouched
+
+    # Seed 0 dropped: its run stays in MLflow and leaves the sweep's status.
+    spec_path = write_spec(tmp_path, "growing", environments=[GENERATED], seeds=[1])
+    shrunk = hiqc("sweep", "run", str(spec_path), "--extend", env=base_env())
+    assert shrunk.returncode == 0, shrunk.stdout[-4000:] + shrunk.stderr[-4000:]
+    assert not re.search(r"^\S+ (reused|started) ", shrunk.stdout, re.MULTILINE), shrunk.stdout
+    assert len(runs_of(store_of(grown), "growing")) == 2
+    status = hiqc("sweep", "status", "growing", "--storage", str(grown.directory.parent), env=base_env())
+    assert "sweep growing: 1 finished" in status.stdout and "/s0" not in status.stdout, status.stdout
+    from dashboards.fetch import load_runs
+
+    (reported,) = load_runs("growing", store_of(grown), sweep="growing").runs
+    assert reported.seed == 1
