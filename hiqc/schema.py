@@ -39,6 +39,8 @@ REUSED_FROM_TAG = "hiqc.reused_from"
 # In place of SWEEP_TAG on a run that an extended sweep's spec no longer asks for: the sweep's name. The
 # run stays in MLflow, out of the sweep's status and report, and goes back when the spec asks for it again.
 LEFT_SWEEP_TAG = "hiqc.left_sweep"
+# How many times the run's trial was preempted (SIGTERMed, checkpointed and retried); absent: never.
+PREEMPTIONS_TAG = "hiqc.preemptions"
 # The accelerator (or `cpu`) a run trained on, as JAX names it: `hiqc sweep plan` reads its speed by it.
 DEVICE_TAG = "hiqc.device"
 # What makes an MLflow run an hiqc run: a run without all of them is counted, not used.

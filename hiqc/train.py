@@ -204,6 +204,15 @@ class Training:
         if (run.step == 0 and self.config["eval_at_start"]) or run.eval_owed:
             self.evaluations.submit(run, run.step, run.state.params)
 
+    def checkpoint_stopped(self, runs: list[SeedRun]) -> None:
+        """Runs stopped by a callback checkpoint where they are (unless they just did), so that a
+        restart continues from there."""
+        every, total = self.config["checkpoint_every"], self.config["steps"]
+        for run in runs:
+            if run.step % every and run.step != total:
+                self.evaluations.collect(before=run.step)
+                run.save_checkpoint(self.config, run.step, run.state, self.evaluations.is_pending(run, run.step))
+
     def update(self, steps: int, vmapped: bool) -> Callable:
         if (steps, vmapped) not in self.updates:
             self.updates[steps, vmapped] = make_update(self.agent, steps, vmap_seeds=vmapped)
@@ -289,7 +298,8 @@ def train(
     with Training.open(config, arrays, progress, seed, eval_workers, eval_in_background) as training:
         run = training.open_run(seed, out_dir, callbacks or Callbacks())
         training.evaluate_at_start(run)
-        training.train_group(SeedGroup([run]), config["steps"], [run])
+        if training.train_group(SeedGroup([run]), config["steps"], [run]) and seed not in training.diverged:
+            training.checkpoint_stopped([run])
     raise_if_diverged(training.diverged, [seed])
     return run.last_eval
 
@@ -312,7 +322,8 @@ def train_seeds(
     checkpoint; it is evaluated with its own seed and reports through `callbacks[i]`, just as `train`
     would run it alone (the numbers agree up to float rounding). A restart resumes every seed from its
     own checkpoint; seeds restored behind the others (a crash between two checkpoint writes) first
-    train on their own up to the others' step. Any seed's `should_stop` stops all of them. A seed whose
+    train on their own up to the others' step. Any seed's `should_stop` stops all of them, each saving
+    a checkpoint where it stopped. A seed whose
     loss becomes non-finite leaves the group while the others go on; at the end TrainingDiverged names
     it. Returns each seed's last evaluation.
 
@@ -340,6 +351,7 @@ def train_seeds(
             behind = min(run.step for run in active)
             until = min([run.step for run in active if run.step > behind] + [total])
             if training.train_group(SeedGroup([run for run in active if run.step == behind]), until, runs):
+                training.checkpoint_stopped([run for run in runs if run.seed not in training.diverged])
                 break
     raise_if_diverged(training.diverged, seeds)
     return [run.last_eval for run in runs]

@@ -42,7 +42,7 @@ from orchestration.tracking import (
     without_credentials,
 )
 from orchestration.tracking_writes import RetryingClient
-from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
+from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, preemptible, run_trial
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
 # resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
@@ -97,17 +97,19 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
     Ray's tables) is the one the sweep was first run with; None when there is nothing to run."""
     from ray import tune
 
-    from orchestration.events import RAY_SETTINGS, EventLog, one_line_ray_logs
+    from orchestration.events import RAY_SETTINGS, EventLog, Preemptions, one_line_ray_logs
 
     if not verbose:
         os.environ.update(RAY_SETTINGS)
         one_line_ray_logs()
 
     resources = sweep.spec.resources
-    trainable = tune.with_resources(
+    # Resources on the function, so that Tune's class of it (the trials' actors) keeps its name.
+    trial_function = tune.with_resources(
         tune.with_parameters(run_trial, runtime=runtime),
         {"cpu": resources.cpu, "gpu": resources.gpu, **resources.custom},
     )
+    trainable = preemptible(trial_function, sweep.spec.preemption_grace_s)
     storage_path, filesystem = tune_storage(sweep)
     experiment = f"{storage_path}/{TUNE_DIR}"
     if mode not in ("run", "extend") and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
@@ -139,7 +141,7 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
             storage_filesystem=filesystem,
             failure_config=tune.FailureConfig(max_failures=sweep.spec.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=CHECKPOINTS_KEPT),
-            callbacks=[] if verbose else [EventLog(sweep.spec.max_failures)],
+            callbacks=[Preemptions()] if verbose else [EventLog(sweep.spec.max_failures)],
             verbose=1 if verbose else 0,
         ),
     )

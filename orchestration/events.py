@@ -9,7 +9,7 @@ import time
 
 from ray.tune import Callback
 
-from orchestration.trainable import EVALUATED_METRIC
+from orchestration.trainable import EVALUATED_METRIC, PREEMPTED_METRIC
 
 # Ray Tune's settings with the event log, set in the driver before Tune starts.
 RAY_SETTINGS = {
@@ -45,7 +45,24 @@ def event_line(name: str, event: str, detail: str = "") -> str:
     return f"{time.strftime('%H:%M:%S')} {event:<12} {name}" + (f"  {detail}" if detail else "")
 
 
-class EventLog(Callback):
+class Preemptions(Callback):
+    """A trial's preemption is not one of its failures. A preempted trial reports `PREEMPTED_METRIC` once
+    its checkpoint is reported, then raises for Tune to retry it; Tune counts the error before any
+    callback hears of it and retries only within `max_failures`, so the count is taken back here, on
+    the report that comes first."""
+
+    def preempted(self) -> set[str]:
+        # Kept in the instance's dict: a sweep first run before this existed restores a callback pickled
+        # without it.
+        return self.__dict__.setdefault("preempted_trials", set())
+
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        if result.get(PREEMPTED_METRIC):
+            trial.run_metadata.num_failures -= 1
+            self.preempted().add(trial.trial_id)
+
+
+class EventLog(Preemptions):
     """Prints each trial event as one line (Tune calls these in the driver, one at a time)."""
 
     def __init__(self, max_failures: int):
@@ -58,6 +75,7 @@ class EventLog(Callback):
         self.log(trial, "started")
 
     def on_trial_result(self, iteration, trials, trial, result, **info):
+        super().on_trial_result(iteration, trials, trial, result, **info)
         if EVALUATED_METRIC in result:
             success = result.get("mean_overall_success")
             self.log(
@@ -71,6 +89,10 @@ class EventLog(Callback):
         self.log(trial, "checkpointed", "" if step is None else f"step {step}")
 
     def on_trial_recover(self, iteration, trials, trial, **info):
+        if trial.trial_id in self.preempted():
+            self.preempted().discard(trial.trial_id)
+            self.log(trial, "retried", "after a preemption (not counted as a failure), from where it stopped")
+            return
         self.log(
             trial,
             "retried",

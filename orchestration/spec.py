@@ -183,6 +183,10 @@ class SweepSpec(StrictModel):
     resources: Resources = Resources()
     max_concurrent_trials: PositiveInt | None = None
     max_failures: NonNegativeInt = 2  # retries of a trial that errored (a run that diverged is not retried)
+    # A trial told to stop (SIGTERM: a preemptible machine's warning, 30-120 s ahead) finishes its gradient
+    # interval, checkpoints and is retried from there, not counted as a failure; past this many seconds it
+    # exits at once, and its retry starts from its last periodic checkpoint.
+    preemption_grace_s: float = Field(25.0, ge=0)
     mlflow: Tracking = Tracking()
     # A directory every node sees (local on one machine, or a shared filesystem), or s3://BUCKET/PREFIX.
     storage: str = Field(DEFAULT_STORAGE, min_length=1)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from hiqc.environ import environment
 from hiqc.errors import HiqcError
-from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG, REUSED_FROM_TAG
+from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG, PREEMPTIONS_TAG, REUSED_FROM_TAG
 from orchestration import cluster
 from orchestration.progress import (
     Progress,
@@ -117,6 +117,8 @@ def print_states(
         failure = run.data.tags.get(FAILURE_TAG, "") if run else ""
         if run and state == "finished" and REUSED_FROM_TAG in run.data.tags:
             failure = f"reused from {reused_from_text(run.data.tags[REUSED_FROM_TAG])}"
+        if run and PREEMPTIONS_TAG in run.data.tags:
+            failure = "; ".join(filter(None, [f"preempted {run.data.tags[PREEMPTIONS_TAG]}x", failure]))
         now_at = progress.get(spec.key)
         step = f"{now_at.step}/{now_at.total}" if now_at else ""
         speed = f"{now_at.steps_per_second:.0f}" if now_at and now_at.steps_per_second else ""

@@ -18,12 +18,14 @@ import json
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
 from hiqc.environ import environment
-from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, train_metric
+from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, PREEMPTIONS_TAG, train_metric
 from orchestration import datasets
 from orchestration.datasets import DatasetRecord
 from orchestration.identity import Identity
@@ -38,6 +40,47 @@ EVALUATED_METRIC = "evaluated_step"
 GPU_MEMORY_VARIABLE = "XLA_PYTHON_CLIENT_MEM_FRACTION"
 # The one key of a Tune trial's config (its search space): the trial key.
 TRIAL_KEY = "trial_key"
+# In the result a preempted trial reports once its checkpoint is, before it exits (orchestration.events).
+PREEMPTED_METRIC = "preempted"
+# The exit status of a trial process still training `preemption_grace_s` after its preemption notice.
+PREEMPTED_EXIT_STATUS = 143
+# Set in a trial's process by SIGTERM: its training stops after the gradient interval it is in.
+PREEMPTION = threading.Event()
+
+
+class TrialPreempted(RuntimeError):
+    """The trial stopped on a preemption notice, checkpointed where it stopped: Tune retries it from there."""
+
+
+def on_preemption_notice(grace_s: float):
+    """The trial process's SIGTERM handler: training stops after its current gradient interval (the
+    training loop asks `PREEMPTION` after each); a process still there `grace_s` later exits at once."""
+
+    def handler(signum, frame) -> None:
+        if not PREEMPTION.is_set():
+            PREEMPTION.set()
+            deadline = threading.Timer(grace_s, os._exit, (PREEMPTED_EXIT_STATUS,))
+            deadline.daemon = True
+            deadline.start()
+
+    return handler
+
+
+def preemptible(trial_function: Callable, grace_s: float) -> type:
+    """Tune's class of the function trainable `trial_function`, with the preemption handler installed by
+    its `setup`, which runs in the actor's main thread: Python runs signal handlers there only, and Tune
+    runs the trial function in a thread of its own. (Ray's own handler, replaced here, exits at once.)"""
+    from ray.tune.trainable import wrap_function
+
+    trainable = wrap_function(trial_function)
+
+    class Preemptible(trainable):
+        def setup(self, config):
+            signal.signal(signal.SIGTERM, on_preemption_notice(grace_s))
+            super().setup(config)
+
+    Preemptible.__name__ = Preemptible.__qualname__ = trainable.__name__
+    return Preemptible
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,7 +242,7 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], reports: CheckpointRe
         if all(other.saved_at == step for other in at_step):
             reports.saved(tune_metrics(step, at_step))
 
-    return Callbacks(on_metrics, on_eval, on_checkpoint)
+    return Callbacks(on_metrics, on_eval, on_checkpoint, should_stop=PREEMPTION.is_set)
 
 
 def tune_metrics(step: int, runs: list[TrackedRun]) -> dict[str, float]:
@@ -288,5 +331,22 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
         if run.spec.seed in diverged:
             run.logger.fail(DIVERGED_PREFIX + str(diverged[run.spec.seed]))
             print(f"run {run.spec.name} ({run.spec.key}) diverged: {diverged[run.spec.seed]}", flush=True)
-        else:
-            run.logger.finish()
+    training = [run for run in runs if run.spec.seed not in diverged]
+    if PREEMPTION.is_set() and any(run.trained_to < run.spec.config["steps"] for run in training):
+        preempted(training)
+    for run in training:
+        run.logger.finish()
+
+
+def preempted(runs: list[TrackedRun]) -> None:
+    """After the checkpoint of where the runs stopped is reported: count the preemption on each run, tell
+    the driver (so that Tune does not count it as a failure) and exit for Tune to retry the trial."""
+    from ray import tune
+
+    for run in runs:
+        tags = run.logger.client.get_run(run.logger.run_id).data.tags
+        run.logger.client.set_tag(run.logger.run_id, PREEMPTIONS_TAG, str(int(tags.get(PREEMPTIONS_TAG, "0")) + 1))
+    steps = sorted({run.trained_to for run in runs})
+    print(f"trial preempted: checkpointed at step {', '.join(map(str, steps))}; Tune retries it from there", flush=True)
+    tune.report({PREEMPTED_METRIC: 1})
+    raise TrialPreempted(f"preempted at step {', '.join(map(str, steps))}")

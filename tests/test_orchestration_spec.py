@@ -114,6 +114,11 @@ MALFORMED = [
     ),
     ("bad-name", with_fields(name="my sweep"), "name: String should match pattern"),
     ("unknown-reuse", with_fields(reuse="always"), "reuse: Input should be 'library', 'any-code' or 'never'"),
+    (
+        "negative-grace",
+        with_fields(preemption_grace_s=-1),
+        "preemption_grace_s: Input should be greater than or equal to 0",
+    ),
 ]
 
 
