@@ -9,7 +9,7 @@ import time
 
 from ray.tune import Callback
 
-from orchestration.trainable import EVALUATED_METRIC, PREEMPTED_METRIC
+from orchestration.trainable import EVALUATED_METRIC, PREEMPTED_METRIC, TrialPreempted
 
 # Ray Tune's settings with the event log, set in the driver before Tune starts.
 RAY_SETTINGS = {
@@ -25,9 +25,13 @@ RAY_SETTINGS = {
 
 
 class OneLineRecords(logging.Filter):
-    """Folds a log record of several lines into one: in the event log, a line is an event."""
+    """Folds a log record of several lines into one: in the event log, a line is an event. Tune's record
+    of a preempted trial's error (its traceback) is left out: the event log's `retried` line says it."""
 
     def filter(self, record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        if error is not None and TrialPreempted.__name__ in str(error):
+            return False
         message = record.getMessage()
         if "\n" in message:
             record.msg, record.args = " ".join(message.split()), None

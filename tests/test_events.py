@@ -29,3 +29,20 @@ def test_a_multi_line_ray_warning_is_one_line_of_the_event_log():
         "Saving the experiment state took 31.5 seconds. It may become a bottleneck: - set X"
     )
     assert "\n" not in handler.format(warning) and handler.format(single).endswith("one line stays as it was")
+
+
+def test_tunes_traceback_of_a_preempted_trial_is_left_out_and_other_errors_are_kept():
+    from ray.exceptions import RayTaskError
+
+    from orchestration.trainable import TrialPreempted
+
+    one_line_ray_logs()
+    handler = logging.getLogger("ray").handlers[0]
+    logger = logging.getLogger("ray.tune.execution.tune_controller")
+
+    def failed(cause: Exception) -> logging.LogRecord:
+        error = RayTaskError("run_trial", f"Traceback (most recent call last):\n{type(cause).__name__}: {cause}", cause)
+        return logger.makeRecord(logger.name, logging.ERROR, __file__, 1, "Trial task failed", (), (None, error, None))
+
+    assert not handler.filter(failed(TrialPreempted("preempted at step 2500")))
+    assert handler.filter(failed(RuntimeError("the worker was lost")))

@@ -77,6 +77,7 @@ def test_a_sigtermed_trial_checkpoints_and_retries_from_where_it_stopped(tmp_pat
     assert 2000 < resumed < 4000 and resumed % TRAINING["log_every"] == 0, output[-4000:]
     assert re.search(r"retried +\S+  after a preemption \(not counted as a failure\)", output), output[-4000:]
     assert not re.search(r"^\S+ failed ", output, re.MULTILINE)  # the event log's: no trial failed
+    assert "Traceback" not in output, output[-4000:]
     assert run.info.status == "FINISHED" and FAILURE_TAG not in run.data.tags
     assert run.data.tags[PREEMPTIONS_TAG] == "1"
     status = hiqc("sweep", "status", "preempted", "--storage", str(tmp_path / "sweeps"), env=base_env())
