@@ -16,9 +16,11 @@ from pathlib import Path
 from hiqc.data.cache import unwritable_reason
 from hiqc.errors import fail
 from orchestration import cluster, datasets
+from orchestration.identity import sweep_identities
+from orchestration.reuse import check_identities, follow_the_spec, stores_in_reach, take_finished
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
 from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
-from orchestration.sweep import Sweep, generation_size
+from orchestration.sweep import Sweep, Trial
 from orchestration.sweep_files import (
     LOCK_FILE,
     MLFLOW_DIR,
@@ -26,21 +28,21 @@ from orchestration.sweep_files import (
     SPEC_FILE,
     TUNE_DIR,
     answering_tracking_uri_of,
+    read_json,
     tracking_uri_of,
     write_json,
 )
 from orchestration.tracking import (
-    DatasetRecord,
     client_for,
-    dataset_record,
     experiment_id_for,
     git_commit,
     redact_uri,
     settle_runs,
+    sweep_runs,
     without_credentials,
 )
 from orchestration.tracking_writes import RetryingClient
-from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, run_trial
+from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, preemptible, run_trial
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
 # resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
@@ -86,25 +88,27 @@ def tracking_server(sweep: Sweep, uri: str | None) -> Iterator[tuple[str, cluste
         server.stop()
 
 
-def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
-    """A new Tuner (mode "run"), or the sweep's restored one, whose run config (the event log or Ray's
-    tables) is the one the sweep was first run with."""
+def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, trials: list[Trial]):
+    """A new Tuner of `trials` (mode "run"), or the sweep's restored one, whose run config (the event log or
+    Ray's tables) is the one the sweep was first run with; None when there is nothing to run."""
     from ray import tune
 
-    from orchestration.events import RAY_SETTINGS, EventLog, NoRetryAfterRefusal, one_line_ray_logs
+    from orchestration.events import RAY_SETTINGS, EventLog, NoRetryAfterRefusal, Preemptions, one_line_ray_logs
 
     if not verbose:
         os.environ.update(RAY_SETTINGS)
         one_line_ray_logs()
 
     resources = sweep.spec.resources
-    trainable = tune.with_resources(
+    # Resources on the function, so that Tune's class of it (the trials' actors) keeps its name.
+    trial_function = tune.with_resources(
         tune.with_parameters(run_trial, runtime=runtime),
         {"cpu": resources.cpu, "gpu": resources.gpu, **resources.custom},
     )
+    trainable = preemptible(trial_function, sweep.spec.preemption_grace_s)
     storage_path, filesystem = tune_storage(sweep)
     experiment = f"{storage_path}/{TUNE_DIR}"
-    if mode != "run" and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
+    if mode not in ("run", "extend") and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
         # Finished trials are kept, unfinished ones continue from their last checkpoints, and trials that
         # errored for good run again (from their last checkpoints) only when asked to.
         return tune.Tuner.restore(
@@ -114,10 +118,13 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
             resume_errored=mode == "rerun-failed",
             storage_filesystem=filesystem,
         )
-    names = TrialNames(sweep.trials)
+    if not trials:
+        return None
+    # An extension's trials get directories of their own beside those of the Tune experiment it follows.
+    names = TrialNames(sweep.trials, extensions_of(sweep))
     return tune.Tuner(
         trainable,
-        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in sweep.trials])},
+        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in trials])},
         tune_config=tune.TuneConfig(
             max_concurrent_trials=sweep.spec.max_concurrent_trials,
             reuse_actors=False,
@@ -130,8 +137,9 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool):
             storage_filesystem=filesystem,
             failure_config=tune.FailureConfig(max_failures=sweep.spec.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=CHECKPOINTS_KEPT),
+            # The event log counts preemptions itself; without it they are still not failures.
             callbacks=[NoRetryAfterRefusal(sweep.spec.max_failures)]
-            + ([] if verbose else [EventLog(sweep.spec.max_failures)]),
+            + [Preemptions() if verbose else EventLog(sweep.spec.max_failures)],
             verbose=1 if verbose else 0,
         ),
     )
@@ -178,10 +186,16 @@ def check_mode(sweep: Sweep, mode: str) -> None:
     from ray import tune
 
     storage_path, filesystem = tune_storage(sweep)
-    if mode == "run" and tune.Tuner.can_restore(f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem):
+    ran = (sweep.directory / RECORD_FILE).is_file() or tune.Tuner.can_restore(
+        f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem
+    )
+    if mode == "extend" and not ran:
+        fail(f"--extend: sweep {sweep.name!r} never ran in {sweep.directory}; run it without --extend")
+    if mode == "run" and ran:
         fail(
             f"sweep {sweep.name!r} already ran in {sweep.directory}; continue it with `hiqc sweep resume {sweep.name} "
-            f"--storage {sweep.directory.parent}` (or `rerun-failed`), or give the spec another name"
+            f"--storage {sweep.directory.parent}` (or `rerun-failed`), grow it with `hiqc sweep run SPEC --extend`, "
+            f"or give the spec another name"
         )
 
 
@@ -227,7 +241,8 @@ def run_sweep(
     commit: str | None = None,
     verbose: bool = False,
 ) -> int:
-    """Run (mode "run"), continue ("resume") or continue with the errored trials ("rerun-failed") a sweep;
+    """Run (mode "run"), grow ("extend": a finished sweep's edited spec, only runs of new identities train),
+    continue ("resume") or continue with the errored trials ("rerun-failed") a sweep;
     `verbose` shows Ray's tables instead of the one-line event log. Returns 0 when every run finished,
     1 otherwise."""
     check_storage(sweep, tracking_uri)
@@ -236,27 +251,6 @@ def run_sweep(
     datasets.check_sources(sweep)
     with driver_lock(sweep):
         return drive(sweep, mode, address, uri, commit, verbose)
-
-
-def dataset_records(sweep: Sweep) -> dict[str, DatasetRecord]:
-    """What each environment's runs train on (after the datasets are prepared), by dataset id."""
-    records = {}
-    for env in sweep.spec.environments:
-        location, checksums = datasets.checksums(sweep, env)
-        if env.source == "generate":
-            episodes, episode_steps = generation_size(env)
-            records[env.id] = dataset_record(
-                env.id,
-                "generated",
-                location,
-                checksums,
-                episodes=episodes,
-                episode_steps=episode_steps,
-                seed=env.data_seed,
-            )
-        else:
-            records[env.id] = dataset_record(env.id, env.source, location, checksums)
-    return records
 
 
 def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit: str | None, verbose: bool) -> int:
@@ -283,9 +277,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         (sweep.directory / SPEC_FILE).write_text(sweep.text)
         if server:
             server.wait_until_ready()
+        extensions = extensions_of(sweep) + (mode == "extend")
         write_json(
             sweep.directory / RECORD_FILE,
             {
+                "extensions": extensions,
                 "name": sweep.name,
                 "experiment": sweep.experiment,
                 "tracking_uri": without_credentials(uri) if uri else None,
@@ -297,6 +293,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         # recorded once the sweep's trials have returned.
         client = RetryingClient(client_for(trial_uri))
         experiment_id = experiment_id_for(client, sweep.experiment)
+        identities = sweep_identities(sweep)
+        if mode == "extend":
+            follow_the_spec(sweep, client, experiment_id)
+        check_identities(sweep, sweep_runs(client, experiment_id, sweep.name), identities)
+        take_finished(sweep, client, experiment_id, identities, stores_in_reach(sweep, uri), sweep.text, commit)
         eval_workers, eval_in_background = sweep.spec.resources.evaluation()
         runtime = TrialRuntime(
             trials={trial.key: trial for trial in sweep.trials},
@@ -307,7 +308,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
             gpu_fraction=sweep.spec.resources.gpu,
             eval_workers=eval_workers,
             eval_in_background=eval_in_background,
-            datasets=dataset_records(sweep),
+            datasets=datasets.records(sweep),
+            identities=identities,
             ray_logs=verbose,
         )
         errors: dict[str, str] = {}
@@ -318,7 +320,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
                 else contextlib.nullcontext()
             )
             with stand_ins:
-                results = make_tuner(sweep, runtime, mode, verbose).fit()
+                tuner = make_tuner(sweep, runtime, mode, verbose, trials_to_train(sweep, client, experiment_id))
+                results = tuner.fit() if tuner else []
             # A trial that errored for good fails all its runs.
             errors = {
                 run.key: error_reason(result.error)
@@ -344,6 +347,18 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         )
         return 1
     return 0
+
+
+def extensions_of(sweep: Sweep) -> int:
+    """How many times the sweep was extended (its record)."""
+    return read_json(sweep.directory / RECORD_FILE).get("extensions", 0)
+
+
+def trials_to_train(sweep: Sweep, client, experiment_id: str) -> list[Trial]:
+    """The trials with a run not FINISHED in MLflow (not trained yet, nor copied from another sweep)."""
+    recorded = sweep_runs(client, experiment_id, sweep.name)
+    finished = {key for key, run in recorded.items() if run.info.status == "FINISHED"}
+    return [trial for trial in sweep.trials if any(run.key not in finished for run in trial.runs)]
 
 
 def error_reason(error: BaseException) -> str:

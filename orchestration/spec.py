@@ -31,6 +31,9 @@ from hiqc.schema import axis_value_label
 from orchestration.storage import storage_problem
 
 DEFAULT_STORAGE = "~/hiqc-sweeps"
+# Which earlier FINISHED runs a sweep takes instead of training (orchestration/identity.py): those of
+# the same identity, the `hiqc/` source included; of the same identity whatever the source; none.
+REUSE_POLICIES = ("library", "any-code", "never")
 RAY_BUILTIN_RESOURCES = ("cpu", "gpu", "memory", "object_store_memory")
 
 
@@ -180,12 +183,17 @@ class SweepSpec(StrictModel):
     resources: Resources = Resources()
     max_concurrent_trials: PositiveInt | None = None
     max_failures: NonNegativeInt = 2  # retries of a trial that errored (a run that diverged is not retried)
+    # A trial told to stop (SIGTERM: a preemptible machine's warning, 30-120 s ahead) finishes its gradient
+    # interval, checkpoints and is retried from there, not counted as a failure; past this many seconds it
+    # exits at once, and its retry starts from its last periodic checkpoint.
+    preemption_grace_s: float = Field(25.0, ge=0)
     mlflow: Tracking = Tracking()
     # A directory every node sees (local on one machine, or a shared filesystem), or s3://BUCKET/PREFIX.
     storage: str = Field(DEFAULT_STORAGE, min_length=1)
     # Copy every dataset into the sweep's storage through the driver, for workers without internet access
     # (generated datasets are always there).
     stage_datasets: bool = False
+    reuse: Literal[REUSE_POLICIES] = "library"
 
     @field_validator("storage")
     @classmethod
