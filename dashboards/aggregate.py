@@ -221,11 +221,7 @@ def eval_scores(run: RunRecord) -> tuple[tuple[int, float], ...]:
 
 def last_logged_step(run: RunRecord) -> int:
     """The last step the run logged anything the dashboards read (evaluations and progress)."""
-    return max(
-        history[-1][0]
-        for key, history in run.histories.items()
-        if history and (key in EVAL_TASK_METRICS or key == PROGRESS_METRIC)
-    )
+    return max(step for key, step in run.last_steps.items() if key in EVAL_TASK_METRICS or key == PROGRESS_METRIC)
 
 
 def select_score(run: RunRecord, step: StepSelection) -> tuple[int, float] | str:

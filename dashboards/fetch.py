@@ -1,10 +1,11 @@
 """Read one sweep's runs from MLflow, exactly as docs/tracking.md says the sweep layer writes them.
 
 Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_runs`, so
-this is the only module that talks to MLflow. Runs are read with paged `search_runs`; metric histories
-are read only for FINISHED runs (the only ones that enter a table) and only for the metrics the
-dashboards use: the five per-task evaluation metrics and the training-progress metric that tells
-where a run's last step was.
+this is the only module that talks to MLflow. Runs are read with paged `search_runs`, which also gives
+each metric's last step (where a run's last step was needs no history); metric histories are read only
+for FINISHED runs (the only ones that enter a table) and only for the five per-task evaluation metrics.
+An SQLite store gets its planner statistics first (`orchestration.store_reads`), so each history read
+uses the per-run index.
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from hiqc.schema import (
     GIT_COMMIT_TAG,
     IDENTITY_TAGS,
     METHOD_TAG,
-    PROGRESS_METRIC,
     SEED_TAG,
     SPEC_ARTIFACT,
     SWEEP_TAG,
@@ -36,6 +36,7 @@ from hiqc.schema import (
     VERSIONS_TAG,
     axes_of_tags,
 )
+from orchestration.store_reads import give_planner_statistics, last_points
 
 # Where a sweep's embedded MLflow server keeps proxied artifacts: beside its SQLite file.
 SERVED_ARTIFACTS_DIR = "artifacts"
@@ -63,9 +64,13 @@ class RunRecord:
     git_commit: str | None
     versions: dict[str, str]  # package -> version, from the `hiqc.versions` tag
     failure: str | None
-    logged_metrics: frozenset[str]
-    # (step, value) pairs sorted by step, for FINISHED runs only: EVAL_TASK_METRICS and PROGRESS_METRIC.
+    last_steps: dict[str, int]  # every logged metric -> the last step it was logged at
+    # (step, value) pairs sorted by step, for FINISHED runs only: the EVAL_TASK_METRICS.
     histories: dict[str, History] = field(default_factory=dict)
+
+    @property
+    def logged_metrics(self) -> frozenset[str]:
+        return frozenset(self.last_steps)
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,8 @@ def _check_reachable(uri: str) -> None:
     database = sqlite_database_path(uri)
     if database is not None and not database.is_file():
         fail(f"no MLflow database at {database} (tracking URI {uri})")  # MLflow would create an empty one
+    if database is not None:
+        give_planner_statistics(database)
     check_tracking_server(uri, "tracking URI")
 
 
@@ -203,7 +210,7 @@ def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
                 git_commit=tags.get(GIT_COMMIT_TAG),
                 versions=_parse_versions(tags.get(VERSIONS_TAG)),
                 failure=tags.get(FAILURE_TAG),
-                logged_metrics=frozenset(run.data.metrics),
+                last_steps={key: step for key, (step, _, _) in last_points(run).items()},
             )
         )
     return records, untagged
@@ -238,8 +245,8 @@ def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
         (record, key)
         for record in records
         if record.status == "FINISHED"
-        for key in (*EVAL_TASK_METRICS, PROGRESS_METRIC)
-        if key in record.logged_metrics
+        for key in EVAL_TASK_METRICS
+        if key in record.last_steps
     ]
 
     def fetch(item: tuple[RunRecord, str]) -> History:

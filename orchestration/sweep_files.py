@@ -20,6 +20,7 @@ from pathlib import Path
 from hiqc.errors import fail
 from orchestration import cluster
 from orchestration.storage import StoreLocation, check_reachable, storage_root, write_text_atomically
+from orchestration.store_reads import give_planner_statistics
 from orchestration.sweep import Sweep, parse_spec
 from orchestration.tracking import check_tracking_server
 
@@ -88,7 +89,11 @@ def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
 
 def embedded_read_uri(sweep: Sweep) -> str | None:
     """Where to read an embedded store: its server while one runs (the SQLite file has one writer, which
-    may be creating its tables), else the SQLite file itself."""
+    may be creating its tables), else the SQLite file itself. Either way the file gets its planner's
+    statistics first, so that reading each run's history costs the same however many runs it holds."""
+    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
+    if isinstance(database, Path) and database.is_file():
+        give_planner_statistics(database)
     embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
     if embedded and cluster.server_answers(embedded):
         return embedded

@@ -430,8 +430,8 @@ def test_final_step_must_be_the_runs_last_step():
         git_commit=None,
         versions={},
         failure=None,
-        logged_metrics=frozenset(evals),
-        histories={**evals, PROGRESS_METRIC: ((250, 9.0), (1000, 9.0))},
+        last_steps={**{key: 500 for key in evals}, PROGRESS_METRIC: 1000},
+        histories=evals,
     )
     assert select_score(run, "final") == "last evaluation at step 500, before the run's last step 1000"
     assert select_score(run, "best") == (500, pytest.approx(0.4))

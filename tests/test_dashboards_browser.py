@@ -25,7 +25,6 @@ def trial(method, env, seed, final, status="FINISHED", variant="default"):
     histories = {}
     if status == "FINISHED":
         histories = {key: tuple((step, final * step / STEPS[-1]) for step in STEPS) for key in EVAL_TASK_METRICS}
-        histories[PROGRESS_METRIC] = tuple((step, 900.0) for step in STEPS)
     return RunRecord(
         run_id=f"{method}{env}{seed}{variant}",
         name=f"{method}/{env}/s{seed}",
@@ -39,7 +38,7 @@ def trial(method, env, seed, final, status="FINISHED", variant="default"):
         git_commit="abc1234",
         versions={"mlflow": "3.18.0"},
         failure="loss became NaN" if status == "FAILED" else None,
-        logged_metrics=frozenset(histories),
+        last_steps={key: STEPS[-1] for key in (*histories, PROGRESS_METRIC)},
         histories=histories,
     )
 

@@ -68,7 +68,6 @@ def test_shipped_table_equals_the_papers_latex_cell_for_cell():
 
 def trial(method, env, seed, final):
     histories = {key: ((1000, final),) for key in EVAL_TASK_METRICS}
-    histories[PROGRESS_METRIC] = ((1000, 900.0),)
     return RunRecord(
         run_id=f"{method}{env}{seed}",
         name=f"{method}/{env}/s{seed}",
@@ -82,7 +81,7 @@ def trial(method, env, seed, final):
         git_commit="abc",
         versions={},
         failure=None,
-        logged_metrics=frozenset(histories),
+        last_steps={**{key: 1000 for key in histories}, PROGRESS_METRIC: 1000},
         histories=histories,
     )
 

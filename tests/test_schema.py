@@ -78,9 +78,9 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
         and failed.failure == "diverged: loss became non-finite at step 600 (train/total_loss)"
     )
     assert ok.histories == {
-        **{metric: ((500, rates[task_result(task)]),) for metric, task in zip(EVAL_TASK_METRICS, TASK_IDS)},
-        PROGRESS_METRIC: ((500, 9.0),),
+        metric: ((500, rates[task_result(task)]),) for metric, task in zip(EVAL_TASK_METRICS, TASK_IDS)
     }
+    assert ok.last_steps[PROGRESS_METRIC] == 500
 
     # The persisted names, written out as docs/tracking.md gives them: stores written earlier must still read.
     raw = client.get_run(ok.run_id)
