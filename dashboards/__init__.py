@@ -6,7 +6,8 @@ package may use `hiqc` and `orchestration`, neither of them uses it.
 - `fetch`: paged reading of a sweep's runs and metric histories from MLflow
 - `aggregate`: per-run scores, the method x task table with bootstrap CIs, curves
 - `bootstrap`, `suite_metrics`: percentile-bootstrap CIs, IQM and probability of improvement
-- `tables`, `plots`, `report`: Markdown/CSV/LaTeX/HTML tables, matplotlib figures, report.html
+- `tables`, `plots`, `report`, `report_html`: Markdown/CSV/LaTeX/HTML tables, matplotlib figures, the
+  report's files and its report.html
 - `compare`: per-task differences between two methods
 - `paper`: the seed paper's main table and a measured table set beside it
 - `cli`: the `report` and `compare` subcommands of `hiqc`
