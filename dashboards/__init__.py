@@ -3,7 +3,8 @@
 Reads exactly what docs/tracking.md says the sweep layer writes. The layers point one way: this
 package may use `hiqc` and `orchestration`, neither of them uses it.
 
-- `fetch`: paged reading of a sweep's runs and metric histories from MLflow
+- `fetch`, `history_cache`: paged reading of a sweep's runs and metric histories from MLflow, and
+  the histories kept on disk between reports
 - `aggregate`: per-run scores, the method x task table with bootstrap CIs, curves
 - `bootstrap`, `suite_metrics`: percentile-bootstrap CIs, IQM and probability of improvement
 - `tables`, `plots`, `report`, `report_html`: Markdown/CSV/LaTeX/HTML tables, matplotlib figures, the

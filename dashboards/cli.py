@@ -68,10 +68,16 @@ def run_report(args: argparse.Namespace) -> int:
     from dashboards.report import generate_report
     from dashboards.tables import status_text
 
-    experiment, tracking_uri, sweep = runs_source(args)
+    experiment, tracking_uri, sweep, cache_dir = runs_source(args)
     out_dir = args.out or Path("reports") / _safe_name(args.name or experiment)
     report = generate_report(
-        experiment, out_dir, tracking_uri=tracking_uri, step=args.step, sweep=sweep, against_paper=args.against == PAPER
+        experiment,
+        out_dir,
+        tracking_uri=tracking_uri,
+        step=args.step,
+        sweep=sweep,
+        against_paper=args.against == PAPER,
+        cache_dir=cache_dir,
     )
     main_table, n_variants = report.main, len(report.table.columns) - len(report.main.columns)
     print(
@@ -97,25 +103,27 @@ def run_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None]:
-    """(experiment, tracking URI, sweep filter) of the command: the sweep NAME's, from its record under
-    --storage (its embedded server while it runs, else its SQLite file), or --experiment's."""
+def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None, Path | None]:
+    """(experiment, tracking URI, sweep filter, results cache folder) of the command: the sweep NAME's,
+    from its record under --storage (its embedded server while it runs, else its SQLite file; the cache
+    in its directory), or --experiment's (the cache folder: None, for the default)."""
     if args.name is None:
         if args.experiment is None:
             fail(
                 "give the sweep's NAME (found under --storage), or --experiment (with --tracking-uri) for runs "
                 "tracked elsewhere"
             )
-        return args.experiment, args.tracking_uri, args.sweep
+        return args.experiment, args.tracking_uri, args.sweep, None
     from orchestration.cli import checked_storage
-    from orchestration.sweep_files import find_sweep, status_store_uri
+    from orchestration.sweep_files import RESULTS_CACHE_DIR, find_sweep, status_store_uri
 
     # The storage as given: a Path would turn s3://BUCKET/PREFIX into s3:/BUCKET/PREFIX.
     record = find_sweep(args.name, checked_storage(args.storage))
     uri = status_store_uri(record, args.tracking_uri)
     if uri is None:
         fail(f"sweep {args.name!r} has recorded no run yet (nothing in {record.directory})")
-    return args.experiment or record.experiment, uri, args.sweep or record.name
+    cache_dir = record.directory / RESULTS_CACHE_DIR if isinstance(record.directory, Path) else None
+    return args.experiment or record.experiment, uri, args.sweep or record.name, cache_dir
 
 
 def _add_source_arguments(parser: argparse.ArgumentParser) -> None:

@@ -3,9 +3,10 @@
 Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_runs`, so
 this is the only module that talks to MLflow. Runs are read with paged `search_runs`, which also gives
 each metric's last step (where a run's last step was needs no history); metric histories are read only
-for FINISHED runs (the only ones that enter a table) and only for the five per-task evaluation metrics.
-An SQLite store gets its planner statistics first (`orchestration.store_reads`), so each history read
-uses the per-run index.
+for FINISHED runs (the only ones that enter a table), only for the five per-task evaluation metrics, and
+only where the results cache (`dashboards.history_cache`) lacks them at the run's last steps. An SQLite
+store gets its planner statistics first (`orchestration.store_reads`), so each history read uses the
+per-run index.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
+from dashboards.history_cache import History, HistoryCache, default_cache_dir
 from hiqc.errors import fail
 from hiqc.schema import (
     DEFAULT_VARIANT,
@@ -44,8 +46,6 @@ SERVED_ARTIFACTS_DIR = "artifacts"
 RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
-
-History = tuple[tuple[int, float], ...]
 
 
 @dataclass(frozen=True)
@@ -87,8 +87,11 @@ class SweepRuns:
     spec_problems: dict[str, str] = field(default_factory=dict)  # sweep name -> why its spec could not be read
 
 
-def load_runs(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
-    """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given).
+def load_runs(
+    experiment: str, tracking_uri: str | None = None, sweep: str | None = None, cache_dir: Path | None = None
+) -> SweepRuns:
+    """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given), its
+    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`).
 
     Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
     has no runs, or two runs claim the same method, env, seed and variant.
@@ -110,7 +113,9 @@ def load_runs(experiment: str, tracking_uri: str | None = None, sweep: str | Non
             where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
             fail(f"no hiqc runs in {where} at {uri}")
         _check_one_run_each(records)
-        records = _with_histories(client, records)
+        cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
+        records = _with_histories(client, records, cache)
+        cache.save()
         specs, spec_problems = _load_specs(client, records, uri)
     except (MlflowException, SQLAlchemyError) as err:
         fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
@@ -240,14 +245,18 @@ def _check_one_run_each(records: list[RunRecord]) -> None:
         seen[key] = record
 
 
-def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
-    wanted = [
-        (record, key)
-        for record in records
-        if record.status == "FINISHED"
-        for key in EVAL_TASK_METRICS
-        if key in record.last_steps
-    ]
+def _with_histories(client, records: list[RunRecord], cache: HistoryCache) -> list[RunRecord]:
+    histories: dict[str, dict[str, History]] = {}
+    wanted: list[tuple[RunRecord, str]] = []
+    for record in records:
+        if record.status != "FINISHED":
+            continue
+        last_steps = {key: record.last_steps[key] for key in EVAL_TASK_METRICS if key in record.last_steps}
+        cached = cache.get(record.run_id, last_steps)
+        if cached is not None:
+            histories[record.run_id] = cached
+        else:
+            wanted += [(record, key) for key in last_steps]
 
     def fetch(item: tuple[RunRecord, str]) -> History:
         record, key = item
@@ -256,9 +265,13 @@ def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
 
     with ThreadPoolExecutor(max_workers=HISTORY_FETCH_THREADS) as pool:
         fetched = list(pool.map(fetch, wanted))
-    histories: dict[str, dict[str, History]] = {}
+    read: dict[str, dict[str, History]] = {}
     for (record, key), history in zip(wanted, fetched):
-        histories.setdefault(record.run_id, {})[key] = history
+        read.setdefault(record.run_id, {})[key] = history
+    for run_id, run_histories in read.items():
+        if all(run_histories.values()):
+            cache.put(run_id, run_histories)
+        histories[run_id] = run_histories
     return [replace(record, histories=histories.get(record.run_id, {})) for record in records]
 
 

@@ -74,9 +74,11 @@ def generate_report(
     n_resamples: int = DEFAULT_RESAMPLES,
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
     against_paper: bool = False,
+    cache_dir: Path | None = None,
 ) -> Report:
-    """Read the sweep from MLflow and write the report into `out_dir`. Raises HiqcError on bad input."""
-    runs = load_runs(experiment, tracking_uri, sweep)
+    """Read the sweep from MLflow (through the results cache in `cache_dir`, see `load_runs`) and write
+    the report into `out_dir`. Raises HiqcError on bad input."""
+    runs = load_runs(experiment, tracking_uri, sweep, cache_dir)
     return write_report(runs, out_dir, step, n_resamples, bootstrap_seed, against_paper)
 
 

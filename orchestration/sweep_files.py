@@ -9,7 +9,8 @@ where the sweep's runs are tracked. It holds:
   driver's machine (`~/.cache/hiqc/driver-locks/`);
 - `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only);
 - `data/`: datasets generated offline for the sweep, and staged ones, with their checksums;
-- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
+- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints);
+- `results-cache/`: the metric histories the dashboards have read (`dashboards.history_cache`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ SPEC_FILE = "spec.yaml"
 RECORD_FILE = "sweep.json"
 JOB_FILE = "job.json"
 LOCK_FILE = "driver.lock"
+RESULTS_CACHE_DIR = "results-cache"
 
 
 def find_sweep(name: str, storage: str) -> Sweep:

@@ -5,10 +5,13 @@ persistent compilation cache in every test process."""
 from __future__ import annotations
 
 import os
+import tempfile
 
 import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The dashboards' results cache of stores read without a sweep: one per test process, never the user's.
+os.environ.setdefault("HIQC_RESULTS_CACHE", tempfile.mkdtemp(prefix="hiqc-results-cache-"))
 
 POINTMAZE = "pointmaze-medium-navigate-v0"
 # Enough data for tiny networks to learn goal reaching in the medium maze in well under a minute.
