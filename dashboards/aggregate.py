@@ -124,7 +124,7 @@ class ResultTable:
         """
         wanted = set(columns)
         wanted_envs = set(self.envs if envs is None else envs)
-        return _assemble_table(
+        return assemble_table(
             {key: cell for key, cell in self.cells.items() if key[1] in wanted and key[0] in wanted_envs},
             self.step,
             self.n_resamples,
@@ -289,7 +289,7 @@ def build_table(
         summary = ", ".join(f"{totals[status]} {status}" for status in RUN_STATUSES if totals[status])
         fail(f"no FINISHED run of experiment {sweep.experiment_name!r} has an evaluation at step {step} ({summary})")
 
-    return _assemble_table(
+    return assemble_table(
         cells,
         step,
         n_resamples,
@@ -375,7 +375,7 @@ def _expected_runs(runs: Iterable[RunRecord]) -> dict[tuple[str, Column], set[in
     return expected
 
 
-def _assemble_table(
+def assemble_table(
     cells: dict[tuple[str, Column], Cell],
     step: StepSelection,
     n_resamples: int,

@@ -5,6 +5,7 @@ Output directory layout::
     table.md  table.csv  table.tex   the paper's table (see dashboards.tables); with `--against paper`,
                                      table.md also holds the comparison with the paper (dashboards.paper)
     cells.csv                        every cell as raw numbers, with seeds and run statuses
+    goals.md  goals.csv  goals.tex   success on each goal of each environment (see dashboards.goals)
     plots/<name>.png, plots/<name>.svg
     report.html                      the table, the figures (embedded), the runs and the provenance
 
@@ -32,6 +33,7 @@ from dashboards.aggregate import (
 )
 from dashboards.bootstrap import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
 from dashboards.fetch import SweepRuns, load_runs
+from dashboards.goals import goal_tables, goals_csv, goals_latex, goals_markdown
 from dashboards.names import axis_name
 from dashboards.paper import PaperComparison, compare_with_paper
 from dashboards.paper import to_markdown as paper_markdown
@@ -51,7 +53,7 @@ from dashboards.tables import cells_csv, to_csv, to_latex, to_markdown
 
 REPORT_FILE = "report.html"
 PLOTS_DIR = "plots"
-TABLE_FILES = ("table.md", "table.csv", "table.tex", "cells.csv")
+TABLE_FILES = ("table.md", "table.csv", "table.tex", "cells.csv", "goals.md", "goals.csv", "goals.tex")
 
 
 @dataclass(frozen=True)
@@ -103,9 +105,12 @@ def write_report(
     try:
         figures = _render_figures(sweep, table, main, summary, paper, staging / PLOTS_DIR)
         markdown = to_markdown(main) + ("\n" + paper_markdown(paper) if paper else "")
-        for name, text in zip(TABLE_FILES, (markdown, to_csv(main), to_latex(main), cells_csv(table))):
+        goals = goal_tables(sweep, main)
+        texts = (markdown, to_csv(main), to_latex(main), cells_csv(table))
+        texts += (goals_markdown(goals), goals_csv(goals), goals_latex(goals))
+        for name, text in zip(TABLE_FILES, texts, strict=True):
             (staging / name).write_text(text, encoding="utf-8")
-        page = report_page(sweep, table, main, variants, summary, paper, figures, staging / PLOTS_DIR)
+        page = report_page(sweep, table, main, goals, variants, summary, paper, figures, staging / PLOTS_DIR)
         (staging / REPORT_FILE).write_text(page, encoding="utf-8")
         _publish(staging, out_dir)
     finally:

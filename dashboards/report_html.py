@@ -12,6 +12,7 @@ from pathlib import Path
 
 from dashboards.aggregate import RUN_STATUSES, USED, ResultTable
 from dashboards.fetch import SweepRuns
+from dashboards.goals import GoalTable, goals_html
 from dashboards.names import env_name
 from dashboards.paper import PaperComparison
 from dashboards.paper import to_html as paper_html
@@ -47,6 +48,7 @@ def report_page(
     sweep: SweepRuns,
     table: ResultTable,
     main: ResultTable,
+    goals: list[GoalTable],
     variants: ResultTable | None,
     summary: SuiteSummary,
     paper: PaperComparison | None,
@@ -79,6 +81,9 @@ def report_page(
             if variants is not None
             else ()
         ),
+        '<section id="goals"><h2>Success per goal</h2>',
+        goals_html(goals),
+        "</section>",
         '<section id="aggregate-metrics"><h2>Aggregate metrics across tasks</h2>',
         _summary_html(summary),
         "</section>",

@@ -67,6 +67,18 @@ def bold_cells(table: ResultTable) -> set[tuple[str, Column]]:
 
 
 def caption(table: ResultTable) -> str:
+    return (
+        f"Success rate (%) at {step_text(table)}, averaged over the five evaluation tasks of each environment, "
+        f"then over seeds (FINISHED runs only). Brackets: {CONFIDENCE_LEVEL:.0%} CI, percentile "
+        f"bootstrap over seeds with {table.n_resamples} resamples; {seed_count_text(table)}. "
+        f"Overall: mean of the task means, its CI from resampling seeds within each task; shown only "
+        f"for columns with a score on every task. Bold: best per row, ties at the shown precision "
+        f"included."
+    )
+
+
+def step_text(table: ResultTable) -> str:
+    """Which evaluation of each run the table holds."""
     if table.step == "final":
         steps = table.selected_steps
         at = f"step {steps[0]:,}" if len(steps) == 1 else f"steps {steps[0]:,} to {steps[-1]:,}"
@@ -78,14 +90,7 @@ def caption(table: ResultTable) -> str:
         )
     else:
         when = f"the evaluation at step {table.step:,}"
-    return (
-        f"Success rate (%) at {when}, averaged over the five evaluation tasks of each environment, "
-        f"then over seeds (FINISHED runs only). Brackets: {CONFIDENCE_LEVEL:.0%} CI, percentile "
-        f"bootstrap over seeds with {table.n_resamples} resamples; {seed_count_text(table)}. "
-        f"Overall: mean of the task means, its CI from resampling seeds within each task; shown only "
-        f"for columns with a score on every task. Bold: best per row, ties at the shown precision "
-        f"included."
-    )
+    return when
 
 
 def seed_count_text(table: ResultTable) -> str:
@@ -106,30 +111,32 @@ def status_text(table: ResultTable) -> str:
     return f"Runs: {sum(totals.values())} expected; " + ", ".join(parts) + "."
 
 
-def grid(table: ResultTable) -> list[list[str]]:
+def grid(table: ResultTable, row_header: str = "Task") -> list[list[str]]:
     """The table as rows of strings, header first, without bold."""
-    rows = [["Task", *(column.label for column in table.columns)]]
+    rows = [[row_header, *(column.label for column in table.columns)]]
     for env in table.envs:
         rows.append([env_name(env), *(cell_text(table.cell(env, column)) for column in table.columns)])
     rows.append([OVERALL, *(overall_text(table.overall[column]) for column in table.columns)])
     return rows
 
 
-def to_markdown(table: ResultTable) -> str:
+def to_markdown(
+    table: ResultTable, caption_text: str | None = None, row_header: str = "Task", status_line: str | None = None
+) -> str:
     bold = bold_cells(table)
-    header, *body = grid(table)
+    header, *body = grid(table, row_header)
     keys = [*table.envs, OVERALL]
     lines = [_markdown_row(header), "|" + "---|" * len(header)]
     for key, row in zip(keys, body):
         label = f"**{row[0]}**" if key == OVERALL else row[0]
         cells = [f"**{text}**" if (key, column) in bold else text for column, text in zip(table.columns, row[1:])]
         lines.append(_markdown_row([label, *cells]))
-    return "\n".join([*lines, "", caption(table), "", status_text(table), ""])
+    return "\n".join([*lines, "", caption_text or caption(table), "", status_line or status_text(table), ""])
 
 
-def to_csv(table: ResultTable) -> str:
+def to_csv(table: ResultTable, row_header: str = "Task") -> str:
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerows(grid(table))
+    csv.writer(buffer, lineterminator="\n").writerows(grid(table, row_header))
     return buffer.getvalue()
 
 
@@ -196,16 +203,18 @@ def cells_csv(table: ResultTable) -> str:
     return buffer.getvalue()
 
 
-def to_latex(table: ResultTable) -> str:
+def to_latex(
+    table: ResultTable, caption_text: str | None = None, label: str = "tab:main-results", row_header: str = "Task"
+) -> str:
     """A booktabs `table` environment with the caption."""
     bold = bold_cells(table)
-    header, *body = grid(table)
+    header, *body = grid(table, row_header)
     keys = [*table.envs, OVERALL]
     lines = [
         r"\begin{table}[t]",
         r"\centering",
-        r"\caption{" + _latex_escape(caption(table)) + "}",
-        r"\label{tab:main-results}",
+        r"\caption{" + _latex_escape(caption_text or caption(table)) + "}",
+        r"\label{" + label + "}",
         r"\resizebox{\textwidth}{!}{%",
         r"\begin{tabular}{l" + "c" * (len(header) - 1) + "}",
         r"\toprule",
@@ -221,14 +230,16 @@ def to_latex(table: ResultTable) -> str:
     return "\n".join(lines)
 
 
-def to_html(table: ResultTable) -> str:
+def to_html(
+    table: ResultTable, caption_text: str | None = None, row_header: str = "Task", status_line: str | None = None
+) -> str:
     """An HTML <table> (no page around it); each cell's title lists its seeds and scores."""
     bold = bold_cells(table)
-    header, *body = grid(table)
+    header, *body = grid(table, row_header)
     keys = [*table.envs, OVERALL]
     out = [
         '<div class="scroll"><table class="results">',
-        f"<caption>{html.escape(caption(table))}</caption>",
+        f"<caption>{html.escape(caption_text or caption(table))}</caption>",
         "<thead><tr>",
     ]
     out += [f"<th>{html.escape(text)}</th>" for text in header]
@@ -243,7 +254,7 @@ def to_html(table: ResultTable) -> str:
             title = "" if key == OVERALL else _cell_title(table.cell(key, column))
             out.append(f'<td title="{html.escape(title)}">{content}</td>' if title else f"<td>{content}</td>")
         out.append("</tr>")
-    out += ["</tbody>", "</table></div>", f'<p class="status">{html.escape(status_text(table))}</p>']
+    out += ["</tbody>", "</table></div>", f'<p class="status">{html.escape(status_line or status_text(table))}</p>']
     return "\n".join(out)
 
 

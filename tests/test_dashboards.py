@@ -293,6 +293,42 @@ def test_report_has_figures_as_png_and_svg_embedded_without_network(report_dir):
     assert not list(report_dir.glob(".report-partial-*"))
 
 
+def test_per_goal_tables_hold_each_tasks_success_over_the_main_tables_runs(report_dir):
+    from dashboards.bootstrap import Estimate
+    from dashboards.tables import format_estimate
+
+    def cell(method, env, variant, goal):
+        scores = [task_values(score)[goal] for score in FINAL_SCORES[(method, env, variant)].values()]
+        text = format_estimate(Estimate(float(np.mean(scores)), *scipy_ci(scores)))
+        return text if len(scores) == 3 else f"{text} (n={len(scores)})"
+
+    goals = (report_dir / "goals.md").read_text()
+    scene = goals[goals.index("### scene-play") :].splitlines()
+    assert scene[2:4] == ["| Goal | GCBC | HIQL | HiQC |", "|---|---|---|---|"]
+    for goal in range(5):
+        row = scene[4 + goal].replace("**", "").split(" | ")
+        assert row[0] == f"| task{goal + 1}"
+        assert row[1:] == [
+            cell("gcbc", SCENE, "default", goal),
+            cell("hiql", SCENE, "default", goal),
+            cell("hiqc", SCENE, "default", goal) + " |",
+        ]
+    main = (report_dir / "table.md").read_text().splitlines()[3]  # scene-play in the main table
+    assert scene[9] == "| **Overall** | " + main.split(" | ", 1)[1].replace(" (n=2)", "")  # the same numbers
+    assert "Runs: 9 expected; 7 used, 1 failed, 1 missing." in scene
+    assert "The paper prints no per-goal values." in goals
+    rows = list(csv.reader((report_dir / "goals.csv").read_text().splitlines()))
+    assert rows[0] == ["env", "Goal", "GCBC", "HIQL", "HiQC"] and rows[1][:3] == [
+        ANTMAZE,
+        "task1",
+        cell("gcbc", ANTMAZE, "default", 0),
+    ]
+    tex = (report_dir / "goals.tex").read_text()
+    assert tex.count(r"\begin{table}") == 2 and r"\label{tab:goals-scene-play-v0}" in tex
+    page = (report_dir / "report.html").read_text()
+    assert page.count("<h3>scene-play</h3>") == 1 and 'id="goals"' in page
+
+
 def test_variants_table_puts_ablation_and_grid_next_to_the_default(report_dir):
     page = (report_dir / "report.html").read_text()
     variants = page[page.index('id="variants"') : page.index('id="aggregate-metrics"')]
