@@ -9,6 +9,8 @@ package may use `hiqc` and `orchestration`, neither of them uses it.
 - `bootstrap`, `suite_metrics`: percentile-bootstrap CIs, IQM and probability of improvement
 - `tables`, `plots`, `report`, `report_html`: Markdown/CSV/LaTeX/HTML tables, matplotlib figures, the
   report's files and its report.html
+- `goals`: per-goal tables (success on each evaluation task of each environment)
+- `export`: the raw data out (scores.csv, scores.npz as rliable takes it) and the table rebuilt from it
 - `compare`: per-task differences between two methods
 - `paper`: the seed paper's main table and a measured table set beside it
 - `cli`: the `report` and `compare` subcommands of `hiqc`

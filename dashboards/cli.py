@@ -50,6 +50,17 @@ def add_subcommands(subparsers) -> None:
         help="set the measured table beside the paper's main table (its values, the differences, "
         "CIs that do not overlap, a verdict per method)",
     )
+    report.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write the raw data there: scores.csv (every evaluation of every task of every run), "
+        "runs.csv, and scores.npz (final scores per method, runs x tasks, as rliable takes them)",
+    )
+    report.add_argument(
+        "--force", action="store_true", help="replace the --export directory if it exists and holds anything"
+    )
     report.set_defaults(func=run_report)
 
     compare = subparsers.add_parser(
@@ -68,6 +79,8 @@ def run_report(args: argparse.Namespace) -> int:
     from dashboards.report import generate_report
     from dashboards.tables import status_text
 
+    if args.force and args.export is None:
+        fail("--force replaces an --export directory; give --export DIR with it")
     experiment, tracking_uri, sweep, cache_dir = runs_source(args)
     out_dir = args.out or Path("reports") / _safe_name(args.name or experiment)
     report = generate_report(
@@ -78,6 +91,8 @@ def run_report(args: argparse.Namespace) -> int:
         sweep=sweep,
         against_paper=args.against == PAPER,
         cache_dir=cache_dir,
+        export=args.export,
+        force=args.force,
     )
     main_table, n_variants = report.main, len(report.table.columns) - len(report.main.columns)
     print(
@@ -87,6 +102,8 @@ def run_report(args: argparse.Namespace) -> int:
         + f"; figures: {', '.join(report.figures) or 'none'})"
     )
     print(status_text(report.table))
+    if args.export is not None:
+        print(f"wrote the raw data (scores.csv, runs.csv, scores.npz) to {args.export}")
     return 0
 
 

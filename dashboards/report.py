@@ -32,6 +32,7 @@ from dashboards.aggregate import (
     sensitivity_curves,
 )
 from dashboards.bootstrap import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
+from dashboards.export import check_export_directory, write_export
 from dashboards.fetch import SweepRuns, load_runs
 from dashboards.goals import goal_tables, goals_csv, goals_latex, goals_markdown
 from dashboards.names import axis_name
@@ -77,11 +78,16 @@ def generate_report(
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
     against_paper: bool = False,
     cache_dir: Path | None = None,
+    export: Path | None = None,
+    force: bool = False,
 ) -> Report:
     """Read the sweep from MLflow (through the results cache in `cache_dir`, see `load_runs`) and write
-    the report into `out_dir`. Raises HiqcError on bad input."""
+    the report into `out_dir`, and its raw data into `export` if given (see `dashboards.export`; `force`
+    replaces an export directory that holds something). Raises HiqcError on bad input."""
+    if export is not None:
+        check_export_directory(export, force)
     runs = load_runs(experiment, tracking_uri, sweep, cache_dir)
-    return write_report(runs, out_dir, step, n_resamples, bootstrap_seed, against_paper)
+    return write_report(runs, out_dir, step, n_resamples, bootstrap_seed, against_paper, export, force)
 
 
 def write_report(
@@ -91,9 +97,12 @@ def write_report(
     n_resamples: int = DEFAULT_RESAMPLES,
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
     against_paper: bool = False,
+    export: Path | None = None,
+    force: bool = False,
 ) -> Report:
     """Aggregate `sweep` and write every output into `out_dir` (created if needed); with `against_paper`,
-    the paper's main table beside the measured one (table.md, report.html and a figure)."""
+    the paper's main table beside the measured one (table.md, report.html and a figure); with `export`,
+    the raw data there."""
     table = build_table(sweep, step, n_resamples, bootstrap_seed)
     main = table.select(table.default_columns) if table.default_columns else table
     variants = _variants_table(table) if table.default_columns and table.variant_columns else None
@@ -115,6 +124,8 @@ def write_report(
         _publish(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    if export is not None:
+        write_export(sweep, table, main, export, force)
     return Report(out_dir, out_dir / REPORT_FILE, table, main, tuple(stem for stem, _, _ in figures))
 
 

@@ -562,3 +562,49 @@ def test_module_runs_standalone_with_one_line_errors(tmp_path):
         result.stderr == f"hiqc report: error: no MLflow database at {tmp_path}/absent.db "
         f"(tracking URI sqlite:///{tmp_path}/absent.db)\n"
     )
+
+
+def test_the_export_rebuilds_table_md_byte_for_byte_and_holds_rliables_score_matrices(store, tmp_path):
+    from dashboards.export import table_from_export
+    from dashboards.tables import to_markdown
+
+    out, export = tmp_path / "report", tmp_path / "export"
+    argv = ["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--out", str(out), "--export", str(export)]
+    assert cli.main(argv) == 0
+    assert to_markdown(table_from_export(export)) == (out / "table.md").read_text()
+
+    with open(export / "scores.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    finished = sum(len(scores) for scores in FINAL_SCORES.values())  # three evaluations of five tasks each
+    assert len(rows) == finished * 3 * 5
+    hiql = [row for row in rows if (row["method"], row["env"], row["seed"]) == ("hiql", SCENE, "0")]
+    assert [(row["task"], row["step"]) for row in hiql[:3]] == [("task1", "1"), ("task1", "500"), ("task1", "1000")]
+    assert float(hiql[2]["success"]) == task_values(0.40)[0]
+
+    matrices = np.load(export / "scores.npz")
+    assert sorted(matrices.files) == ["gcbc", "hiqc", "hiql"]
+    hiql_scores = matrices["hiql"]  # seeds 0, 1, 2 x antmaze-large, scene-play; seed 2 has no scene run
+    assert hiql_scores.shape == (3, 2) and np.isnan(hiql_scores[2, 1])
+    expected = [run_score(FINAL_SCORES[("hiql", ANTMAZE, "default")][seed]) for seed in range(3)]
+    assert hiql_scores[:, 0] == pytest.approx(expected, abs=1e-15)
+    assert json.loads((export / "export.json").read_text())["npz_tasks"] == [ANTMAZE, SCENE]
+
+
+def test_an_export_directory_that_holds_anything_is_refused_and_replaced_with_force(store, tmp_path, capsys):
+    out, export = tmp_path / "report", tmp_path / "export"
+    export.mkdir()
+    (export / "mine.txt").write_text("keep me")
+    argv = ["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--out", str(out), "--export", str(export)]
+    assert cli.main(argv) == 2
+    error = capsys.readouterr().err
+    assert error == f"hiqc report: error: --export: {export} exists and is not empty; give a new or empty " + (
+        "directory, or --force to replace it\n"
+    )
+    assert not out.exists() and (export / "mine.txt").read_text() == "keep me"
+
+    assert cli.main([*argv, "--force"]) == 0
+    assert sorted(path.name for path in export.iterdir()) == ["export.json", "runs.csv", "scores.csv", "scores.npz"]
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["export", "report"]  # nothing left beside it
+
+    assert cli.main(["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--force"]) == 2
+    assert "--force replaces an --export directory" in capsys.readouterr().err
