@@ -12,6 +12,7 @@ package may use `hiqc` and `orchestration`, neither of them uses it.
 - `goals`: per-goal tables (success on each evaluation task of each environment)
 - `export`: the raw data out (scores.csv, scores.npz as rliable takes it) and the table rebuilt from it
 - `compare`: per-task differences between two methods
+- `sweep_compare`: two sweeps side by side, their runs paired, with `--fail-on-drop`
 - `paper`: the seed paper's main table and a measured table set beside it
 - `cli`: the `report` and `compare` subcommands of `hiqc`
 - `browser`: headless-Chromium screenshots and console checks of a report

@@ -65,13 +65,28 @@ def add_subcommands(subparsers) -> None:
 
     compare = subparsers.add_parser(
         "compare",
-        help="per-task differences with CIs between two methods of a sweep",
-        description="Print mean(A) - mean(B) per task and overall, with 95% bootstrap CIs.",
+        help="two sweeps side by side (hiqc compare A B), or two methods of one sweep (--methods A,B)",
+        description="With two sweep names A and B: pair their runs by method, environment, resolved config "
+        "and seed, and print each cell's means and B - A with a 95%% paired-bootstrap CI and a verdict. With "
+        "--methods A,B (and at most one sweep name): print mean(A) - mean(B) per task and overall, with 95%% "
+        "bootstrap CIs.",
     )
-    _add_source_arguments(compare)
+    _add_source_arguments(compare, positional=False)
     compare.add_argument(
-        "--methods", required=True, metavar="A,B", help="two registry method names (default variants), e.g. hiqc,hiql"
+        "names", nargs="*", metavar="NAME", help="two sweeps (A B) to compare, or the one sweep of --methods"
     )
+    compare.add_argument(
+        "--methods", default=None, metavar="A,B", help="two registry method names (default variants), e.g. hiqc,hiql"
+    )
+    compare.add_argument(
+        "--fail-on-drop",
+        dest="fail_on_drop",
+        type=float,
+        default=None,
+        metavar="PTS",
+        help="A B only: exit 1 when a cell of B is below A by more than PTS percentage points, its CI excluding 0",
+    )
+    compare.add_argument("--out", type=Path, default=None, help="A B only: also write compare.md and compare.csv here")
     compare.set_defaults(func=run_compare)
 
 
@@ -108,6 +123,14 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
+    if args.methods is None:
+        return run_sweep_comparison(args)
+    if len(args.names) > 1 or args.fail_on_drop is not None or args.out is not None:
+        fail(
+            "--methods compares two methods of one sweep (at most one NAME, no --fail-on-drop or --out); "
+            "to compare two sweeps, give their names without --methods: hiqc compare A B"
+        )
+    args.name = args.names[0] if args.names else None
     from dashboards.aggregate import Column, build_table
     from dashboards.compare import compare_columns, format_comparison
     from dashboards.fetch import load_runs
@@ -118,6 +141,43 @@ def run_compare(args: argparse.Namespace) -> int:
     table = build_table(load_runs(*runs_source(args)), args.step)
     print(format_comparison(compare_columns(table, Column(methods[0]), Column(methods[1]))))
     return 0
+
+
+def run_sweep_comparison(args: argparse.Namespace) -> int:
+    """`hiqc compare A B`: exit 1 when --fail-on-drop finds a cell that dropped, else 0."""
+    if len(args.names) != 2:
+        fail(
+            "give two sweep names to compare two sweeps (hiqc compare A B), or --methods A,B to compare two "
+            "methods of one sweep"
+        )
+    if args.fail_on_drop is not None and not args.fail_on_drop >= 0:
+        fail(f"--fail-on-drop: expected a non-negative number of percentage points, got {args.fail_on_drop:g}")
+    if args.experiment is not None or args.sweep is not None:
+        fail("--experiment and --sweep pick the runs of one sweep; hiqc compare A B finds each sweep by its name")
+    first_name, second_name = args.names
+    if first_name == second_name:
+        fail(f"sweep {first_name!r} compared with itself: give two different sweeps")
+    from dashboards.aggregate import build_table
+    from dashboards.fetch import load_runs
+    from dashboards.sweep_compare import compare_sweeps, drop_line, format_sweep_comparison, to_csv, to_markdown
+
+    sides = []
+    for name in (first_name, second_name):
+        runs = load_runs(*runs_source(argparse.Namespace(**{**vars(args), "name": name})))
+        sides.append((runs, build_table(runs, args.step)))
+    comparison = compare_sweeps(first_name, sides[0], second_name, sides[1])
+    print(format_sweep_comparison(comparison))
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "compare.md").write_text(to_markdown(comparison), encoding="utf-8")
+        (args.out / "compare.csv").write_text(to_csv(comparison), encoding="utf-8")
+        print(f"wrote {args.out / 'compare.md'} and {args.out / 'compare.csv'}")
+    if args.fail_on_drop is None:
+        return 0
+    dropped = [cell for cell in comparison.cells if cell.drops_below(args.fail_on_drop)]
+    for cell in dropped:
+        print(drop_line(cell, args.fail_on_drop))
+    return 1 if dropped else 0
 
 
 def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None, Path | None]:
@@ -143,12 +203,13 @@ def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None, 
     return args.experiment or record.experiment, uri, args.sweep or record.name, cache_dir
 
 
-def _add_source_arguments(parser: argparse.ArgumentParser) -> None:
+def _add_source_arguments(parser: argparse.ArgumentParser, positional: bool = True) -> None:
     from orchestration.cli import add_storage_option
 
-    parser.add_argument(
-        "name", nargs="?", default=None, help="the sweep's name: its runs are found from its record under --storage"
-    )
+    if positional:
+        parser.add_argument(
+            "name", nargs="?", default=None, help="the sweep's name: its runs are found from its record under --storage"
+        )
     add_storage_option(parser)
     parser.add_argument(
         "--experiment",

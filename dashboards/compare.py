@@ -82,9 +82,9 @@ def format_comparison(comparison: Comparison) -> str:
     rows = [header]
     for task in comparison.tasks:
         rows.append(
-            [env_name(task.env), cell_text(task.first), cell_text(task.second), _difference_text(task.difference)]
+            [env_name(task.env), cell_text(task.first), cell_text(task.second), difference_text(task.difference)]
         )
-    rows.append([f"Overall ({comparison.n_common_tasks} tasks)", "", "", _difference_text(comparison.overall)])
+    rows.append([f"Overall ({comparison.n_common_tasks} tasks)", "", "", difference_text(comparison.overall)])
     widths = [max(len(row[index]) for row in rows) for index in range(len(header))]
     lines = ["  ".join(text.ljust(width) for text, width in zip(row, widths)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * width for width in widths))
@@ -97,7 +97,8 @@ def format_comparison(comparison: Comparison) -> str:
     return "\n".join(lines)
 
 
-def _difference_text(estimate: Estimate | None) -> str:
+def difference_text(estimate: Estimate | None) -> str:
+    """A difference in percentage points with its CI, `+5 [+2,+8] *` (the star: the CI excludes 0)."""
     if estimate is None:
         return NO_VALUE
     excludes_zero = estimate.low > 0 or estimate.high < 0

@@ -65,6 +65,7 @@ class RunRecord:
     versions: dict[str, str]  # package -> version, from the `hiqc.versions` tag
     failure: str | None
     last_steps: dict[str, int]  # every logged metric -> the last step it was logged at
+    params: dict[str, str] = field(default_factory=dict)  # the resolved config, as logged
     # (step, value) pairs sorted by step, for FINISHED runs only: the EVAL_TASK_METRICS.
     histories: dict[str, History] = field(default_factory=dict)
 
@@ -216,6 +217,7 @@ def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
                 versions=_parse_versions(tags.get(VERSIONS_TAG)),
                 failure=tags.get(FAILURE_TAG),
                 last_steps={key: step for key, (step, _, _) in last_points(run).items()},
+                params=dict(run.data.params),
             )
         )
     return records, untagged
