@@ -107,3 +107,18 @@ def test_last_points_are_each_metrics_highest_step(tmp_path):
         client.log_metric(run_id, PROGRESS_METRIC, value, step=step, timestamp=1000 + step)
     (run,) = client.search_runs([client.get_run(run_id).info.experiment_id])
     assert last_points(run) == {PROGRESS_METRIC: (10, 1.0, 1010)}
+
+
+def test_the_embedded_store_of_a_sweep_gets_statistics_when_status_or_a_report_finds_it(store, tmp_path):
+    import yaml
+
+    from orchestration.sweep_files import embedded_read_uri, find_sweep
+
+    directory = tmp_path / "sweeps" / "reads"
+    (directory / "mlflow").mkdir(parents=True)
+    store.rename(directory / "mlflow" / "mlflow.db")
+    spec = {"name": "reads", "methods": ["gcbc"], "environments": [SCENE], "seeds": [0]}
+    (directory / "spec.yaml").write_text(yaml.safe_dump(spec))
+    uri = embedded_read_uri(find_sweep("reads", str(tmp_path / "sweeps")))
+    assert uri == f"sqlite:///{directory / 'mlflow' / 'mlflow.db'}"  # no server runs: the file itself
+    assert "index_metrics_run_uuid_key_step (run_uuid=? AND key=?)" in query_plan(directory / "mlflow" / "mlflow.db")
