@@ -67,8 +67,8 @@ def add_subcommands(subparsers) -> None:
         "compare",
         help="two sweeps side by side (hiqc compare A B), or two methods of one sweep (--methods A,B)",
         description="With two sweep names A and B: pair their runs by method, environment, resolved config "
-        "and seed, and print each cell's means and B - A with a 95%% paired-bootstrap CI and a verdict. With "
-        "--methods A,B (and at most one sweep name): print mean(A) - mean(B) per task and overall, with 95%% "
+        "and seed, and print each cell's means and B - A with a 95% paired-bootstrap CI and a verdict. With "
+        "--methods A,B (and at most one sweep name): print mean(A) - mean(B) per task and overall, with 95% "
         "bootstrap CIs.",
     )
     _add_source_arguments(compare, positional=False)
