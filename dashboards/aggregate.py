@@ -124,7 +124,7 @@ class ResultTable:
         """
         wanted = set(columns)
         wanted_envs = set(self.envs if envs is None else envs)
-        return _assemble_table(
+        return assemble_table(
             {key: cell for key, cell in self.cells.items() if key[1] in wanted and key[0] in wanted_envs},
             self.step,
             self.n_resamples,
@@ -221,11 +221,7 @@ def eval_scores(run: RunRecord) -> tuple[tuple[int, float], ...]:
 
 def last_logged_step(run: RunRecord) -> int:
     """The last step the run logged anything the dashboards read (evaluations and progress)."""
-    return max(
-        history[-1][0]
-        for key, history in run.histories.items()
-        if history and (key in EVAL_TASK_METRICS or key == PROGRESS_METRIC)
-    )
+    return max(step for key, step in run.last_steps.items() if key in EVAL_TASK_METRICS or key == PROGRESS_METRIC)
 
 
 def select_score(run: RunRecord, step: StepSelection) -> tuple[int, float] | str:
@@ -293,7 +289,7 @@ def build_table(
         summary = ", ".join(f"{totals[status]} {status}" for status in RUN_STATUSES if totals[status])
         fail(f"no FINISHED run of experiment {sweep.experiment_name!r} has an evaluation at step {step} ({summary})")
 
-    return _assemble_table(
+    return assemble_table(
         cells,
         step,
         n_resamples,
@@ -379,7 +375,7 @@ def _expected_runs(runs: Iterable[RunRecord]) -> dict[tuple[str, Column], set[in
     return expected
 
 
-def _assemble_table(
+def assemble_table(
     cells: dict[tuple[str, Column], Cell],
     step: StepSelection,
     n_resamples: int,

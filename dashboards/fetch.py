@@ -1,10 +1,12 @@
 """Read one sweep's runs from MLflow, exactly as docs/tracking.md says the sweep layer writes them.
 
 Everything else in `dashboards` works on the :class:`SweepRuns` returned by :func:`load_runs`, so
-this is the only module that talks to MLflow. Runs are read with paged `search_runs`; metric histories
-are read only for FINISHED runs (the only ones that enter a table) and only for the metrics the
-dashboards use: the five per-task evaluation metrics and the training-progress metric that tells
-where a run's last step was.
+this is the only module that talks to MLflow. Runs are read with paged `search_runs`, which also gives
+each metric's last step (where a run's last step was needs no history); metric histories are read only
+for FINISHED runs (the only ones that enter a table), only for the five per-task evaluation metrics, and
+only where the results cache (`dashboards.history_cache`) lacks them at the run's last steps. An SQLite
+store gets its planner statistics first (`orchestration.store_reads`), so each history read uses the
+per-run index.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
+from dashboards.history_cache import History, HistoryCache, default_cache_dir
 from hiqc.errors import fail
 from hiqc.schema import (
     DEFAULT_VARIANT,
@@ -28,7 +31,6 @@ from hiqc.schema import (
     GIT_COMMIT_TAG,
     IDENTITY_TAGS,
     METHOD_TAG,
-    PROGRESS_METRIC,
     SEED_TAG,
     SPEC_ARTIFACT,
     SWEEP_TAG,
@@ -36,6 +38,7 @@ from hiqc.schema import (
     VERSIONS_TAG,
     axes_of_tags,
 )
+from orchestration.store_reads import give_planner_statistics, last_points
 
 # Where a sweep's embedded MLflow server keeps proxied artifacts: beside its SQLite file.
 SERVED_ARTIFACTS_DIR = "artifacts"
@@ -43,8 +46,6 @@ SERVED_ARTIFACTS_DIR = "artifacts"
 RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
-
-History = tuple[tuple[int, float], ...]
 
 
 @dataclass(frozen=True)
@@ -63,9 +64,14 @@ class RunRecord:
     git_commit: str | None
     versions: dict[str, str]  # package -> version, from the `hiqc.versions` tag
     failure: str | None
-    logged_metrics: frozenset[str]
-    # (step, value) pairs sorted by step, for FINISHED runs only: EVAL_TASK_METRICS and PROGRESS_METRIC.
+    last_steps: dict[str, int]  # every logged metric -> the last step it was logged at
+    params: dict[str, str] = field(default_factory=dict)  # the resolved config, as logged
+    # (step, value) pairs sorted by step, for FINISHED runs only: the EVAL_TASK_METRICS.
     histories: dict[str, History] = field(default_factory=dict)
+
+    @property
+    def logged_metrics(self) -> frozenset[str]:
+        return frozenset(self.last_steps)
 
 
 @dataclass(frozen=True)
@@ -82,8 +88,11 @@ class SweepRuns:
     spec_problems: dict[str, str] = field(default_factory=dict)  # sweep name -> why its spec could not be read
 
 
-def load_runs(experiment: str, tracking_uri: str | None = None, sweep: str | None = None) -> SweepRuns:
-    """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given).
+def load_runs(
+    experiment: str, tracking_uri: str | None = None, sweep: str | None = None, cache_dir: Path | None = None
+) -> SweepRuns:
+    """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given), its
+    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`).
 
     Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
     has no runs, or two runs claim the same method, env, seed and variant.
@@ -105,7 +114,9 @@ def load_runs(experiment: str, tracking_uri: str | None = None, sweep: str | Non
             where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
             fail(f"no hiqc runs in {where} at {uri}")
         _check_one_run_each(records)
-        records = _with_histories(client, records)
+        cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
+        records = _with_histories(client, records, cache)
+        cache.save()
         specs, spec_problems = _load_specs(client, records, uri)
     except (MlflowException, SQLAlchemyError) as err:
         fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
@@ -134,6 +145,8 @@ def _check_reachable(uri: str) -> None:
     database = sqlite_database_path(uri)
     if database is not None and not database.is_file():
         fail(f"no MLflow database at {database} (tracking URI {uri})")  # MLflow would create an empty one
+    if database is not None:
+        give_planner_statistics(database)
     check_tracking_server(uri, "tracking URI")
 
 
@@ -203,7 +216,8 @@ def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
                 git_commit=tags.get(GIT_COMMIT_TAG),
                 versions=_parse_versions(tags.get(VERSIONS_TAG)),
                 failure=tags.get(FAILURE_TAG),
-                logged_metrics=frozenset(run.data.metrics),
+                last_steps={key: step for key, (step, _, _) in last_points(run).items()},
+                params=dict(run.data.params),
             )
         )
     return records, untagged
@@ -233,14 +247,18 @@ def _check_one_run_each(records: list[RunRecord]) -> None:
         seen[key] = record
 
 
-def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
-    wanted = [
-        (record, key)
-        for record in records
-        if record.status == "FINISHED"
-        for key in (*EVAL_TASK_METRICS, PROGRESS_METRIC)
-        if key in record.logged_metrics
-    ]
+def _with_histories(client, records: list[RunRecord], cache: HistoryCache) -> list[RunRecord]:
+    histories: dict[str, dict[str, History]] = {}
+    wanted: list[tuple[RunRecord, str]] = []
+    for record in records:
+        if record.status != "FINISHED":
+            continue
+        last_steps = {key: record.last_steps[key] for key in EVAL_TASK_METRICS if key in record.last_steps}
+        cached = cache.get(record.run_id, last_steps)
+        if cached is not None:
+            histories[record.run_id] = cached
+        else:
+            wanted += [(record, key) for key in last_steps]
 
     def fetch(item: tuple[RunRecord, str]) -> History:
         record, key = item
@@ -249,9 +267,13 @@ def _with_histories(client, records: list[RunRecord]) -> list[RunRecord]:
 
     with ThreadPoolExecutor(max_workers=HISTORY_FETCH_THREADS) as pool:
         fetched = list(pool.map(fetch, wanted))
-    histories: dict[str, dict[str, History]] = {}
+    read: dict[str, dict[str, History]] = {}
     for (record, key), history in zip(wanted, fetched):
-        histories.setdefault(record.run_id, {})[key] = history
+        read.setdefault(record.run_id, {})[key] = history
+    for run_id, run_histories in read.items():
+        if all(run_histories.values()):
+            cache.put(run_id, run_histories)
+        histories[run_id] = run_histories
     return [replace(record, histories=histories.get(record.run_id, {})) for record in records]
 
 

@@ -9,7 +9,8 @@ where the sweep's runs are tracked. It holds:
   driver's machine (`~/.cache/hiqc/driver-locks/`);
 - `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only);
 - `data/`: datasets generated offline for the sweep, and staged ones, with their checksums;
-- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints).
+- `tune/`: the Ray Tune experiment (its state and the trials' checkpoints);
+- `results-cache/`: the metric histories the dashboards have read (`dashboards.history_cache`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from hiqc.errors import fail
 from orchestration import cluster
 from orchestration.storage import StoreLocation, check_reachable, storage_root, write_text_atomically
+from orchestration.store_reads import give_planner_statistics
 from orchestration.sweep import Sweep, parse_spec
 from orchestration.tracking import check_tracking_server
 
@@ -29,6 +31,7 @@ SPEC_FILE = "spec.yaml"
 RECORD_FILE = "sweep.json"
 JOB_FILE = "job.json"
 LOCK_FILE = "driver.lock"
+RESULTS_CACHE_DIR = "results-cache"
 
 
 def find_sweep(name: str, storage: str) -> Sweep:
@@ -88,7 +91,11 @@ def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
 
 def embedded_read_uri(sweep: Sweep) -> str | None:
     """Where to read an embedded store: its server while one runs (the SQLite file has one writer, which
-    may be creating its tables), else the SQLite file itself."""
+    may be creating its tables), else the SQLite file itself. Either way the file gets its planner's
+    statistics first, so that reading each run's history costs the same however many runs it holds."""
+    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
+    if isinstance(database, Path) and database.is_file():
+        give_planner_statistics(database)
     embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
     if embedded and cluster.server_answers(embedded):
         return embedded

@@ -293,6 +293,42 @@ def test_report_has_figures_as_png_and_svg_embedded_without_network(report_dir):
     assert not list(report_dir.glob(".report-partial-*"))
 
 
+def test_per_goal_tables_hold_each_tasks_success_over_the_main_tables_runs(report_dir):
+    from dashboards.bootstrap import Estimate
+    from dashboards.tables import format_estimate
+
+    def cell(method, env, variant, goal):
+        scores = [task_values(score)[goal] for score in FINAL_SCORES[(method, env, variant)].values()]
+        text = format_estimate(Estimate(float(np.mean(scores)), *scipy_ci(scores)))
+        return text if len(scores) == 3 else f"{text} (n={len(scores)})"
+
+    goals = (report_dir / "goals.md").read_text()
+    scene = goals[goals.index("### scene-play") :].splitlines()
+    assert scene[2:4] == ["| Goal | GCBC | HIQL | HiQC |", "|---|---|---|---|"]
+    for goal in range(5):
+        row = scene[4 + goal].replace("**", "").split(" | ")
+        assert row[0] == f"| task{goal + 1}"
+        assert row[1:] == [
+            cell("gcbc", SCENE, "default", goal),
+            cell("hiql", SCENE, "default", goal),
+            cell("hiqc", SCENE, "default", goal) + " |",
+        ]
+    main = (report_dir / "table.md").read_text().splitlines()[3]  # scene-play in the main table
+    assert scene[9] == "| **Overall** | " + main.split(" | ", 1)[1].replace(" (n=2)", "")  # the same numbers
+    assert "Runs: 9 expected; 7 used, 1 failed, 1 missing." in scene
+    assert "The paper prints no per-goal values." in goals
+    rows = list(csv.reader((report_dir / "goals.csv").read_text().splitlines()))
+    assert rows[0] == ["env", "Goal", "GCBC", "HIQL", "HiQC"] and rows[1][:3] == [
+        ANTMAZE,
+        "task1",
+        cell("gcbc", ANTMAZE, "default", 0),
+    ]
+    tex = (report_dir / "goals.tex").read_text()
+    assert tex.count(r"\begin{table}") == 2 and r"\label{tab:goals-scene-play-v0}" in tex
+    page = (report_dir / "report.html").read_text()
+    assert page.count("<h3>scene-play</h3>") == 1 and 'id="goals"' in page
+
+
 def test_variants_table_puts_ablation_and_grid_next_to_the_default(report_dir):
     page = (report_dir / "report.html").read_text()
     variants = page[page.index('id="variants"') : page.index('id="aggregate-metrics"')]
@@ -430,8 +466,8 @@ def test_final_step_must_be_the_runs_last_step():
         git_commit=None,
         versions={},
         failure=None,
-        logged_metrics=frozenset(evals),
-        histories={**evals, PROGRESS_METRIC: ((250, 9.0), (1000, 9.0))},
+        last_steps={**{key: 500 for key in evals}, PROGRESS_METRIC: 1000},
+        histories=evals,
     )
     assert select_score(run, "final") == "last evaluation at step 500, before the run's last step 1000"
     assert select_score(run, "best") == (500, pytest.approx(0.4))
@@ -526,3 +562,49 @@ def test_module_runs_standalone_with_one_line_errors(tmp_path):
         result.stderr == f"hiqc report: error: no MLflow database at {tmp_path}/absent.db "
         f"(tracking URI sqlite:///{tmp_path}/absent.db)\n"
     )
+
+
+def test_the_export_rebuilds_table_md_byte_for_byte_and_holds_rliables_score_matrices(store, tmp_path):
+    from dashboards.export import table_from_export
+    from dashboards.tables import to_markdown
+
+    out, export = tmp_path / "report", tmp_path / "export"
+    argv = ["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--out", str(out), "--export", str(export)]
+    assert cli.main(argv) == 0
+    assert to_markdown(table_from_export(export)) == (out / "table.md").read_text()
+
+    with open(export / "scores.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    finished = sum(len(scores) for scores in FINAL_SCORES.values())  # three evaluations of five tasks each
+    assert len(rows) == finished * 3 * 5
+    hiql = [row for row in rows if (row["method"], row["env"], row["seed"]) == ("hiql", SCENE, "0")]
+    assert [(row["task"], row["step"]) for row in hiql[:3]] == [("task1", "1"), ("task1", "500"), ("task1", "1000")]
+    assert float(hiql[2]["success"]) == task_values(0.40)[0]
+
+    matrices = np.load(export / "scores.npz")
+    assert sorted(matrices.files) == ["gcbc", "hiqc", "hiql"]
+    hiql_scores = matrices["hiql"]  # seeds 0, 1, 2 x antmaze-large, scene-play; seed 2 has no scene run
+    assert hiql_scores.shape == (3, 2) and np.isnan(hiql_scores[2, 1])
+    expected = [run_score(FINAL_SCORES[("hiql", ANTMAZE, "default")][seed]) for seed in range(3)]
+    assert hiql_scores[:, 0] == pytest.approx(expected, abs=1e-15)
+    assert json.loads((export / "export.json").read_text())["npz_tasks"] == [ANTMAZE, SCENE]
+
+
+def test_an_export_directory_that_holds_anything_is_refused_and_replaced_with_force(store, tmp_path, capsys):
+    out, export = tmp_path / "report", tmp_path / "export"
+    export.mkdir()
+    (export / "mine.txt").write_text("keep me")
+    argv = ["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--out", str(out), "--export", str(export)]
+    assert cli.main(argv) == 2
+    error = capsys.readouterr().err
+    assert error == f"hiqc report: error: --export: {export} exists and is not empty; give a new or empty " + (
+        "directory, or --force to replace it\n"
+    )
+    assert not out.exists() and (export / "mine.txt").read_text() == "keep me"
+
+    assert cli.main([*argv, "--force"]) == 0
+    assert sorted(path.name for path in export.iterdir()) == ["export.json", "runs.csv", "scores.csv", "scores.npz"]
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["export", "report"]  # nothing left beside it
+
+    assert cli.main(["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--force"]) == 2
+    assert "--force replaces an --export directory" in capsys.readouterr().err
