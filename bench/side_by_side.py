@@ -200,6 +200,11 @@ def load_snapshot(run_dir: Path, step: int) -> dict:
         return pickle.load(file)
 
 
+def recorded_evaluations(run_dir: Path) -> list[dict]:
+    path = run_dir / "evaluations.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
 # ----- training -----
 def train(harness: Harness, impl: str, batches: str, seed: int, steps: int, snapshots: list[int], run_dir: Path):
     """Train one side; hiqc on its own batches runs its real path (the fused, device-sampled update)."""
@@ -429,7 +434,10 @@ def main(argv=None) -> int:
                         rows.append({"run": label, "step": step, **measures})
             common.print_table(rows, [(k, k, ".3f" if k not in ("run", "step") else "") for k in rows[0]])
             if args.json:
-                args.json.write_text(json.dumps({"task": args.task, "rows": rows}, indent=1) + "\n")
+                evaluations = {label: recorded_evaluations(Path(run_dir)) for label, run_dir in pairs}
+                document = {"machine": common.machine_info(), "task": args.task, "rows": rows}
+                document["evaluations"] = evaluations
+                args.json.write_text(json.dumps(document, indent=1) + "\n")
             if args.plot:
                 plot_landscapes(grid, fields, [label for label, _ in pairs], args.steps, args.plot)
     except HiqcError as err:
