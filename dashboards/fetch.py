@@ -24,6 +24,7 @@ from urllib.parse import urlparse
 from dashboards.history_cache import History, HistoryCache, default_cache_dir
 from hiqc.errors import fail
 from hiqc.schema import (
+    ANY_CODE_IDENTITY_TAG,
     DEFAULT_VARIANT,
     ENV_TAG,
     EVAL_TASK_METRICS,
@@ -66,6 +67,9 @@ class RunRecord:
     failure: str | None
     last_steps: dict[str, int]  # every logged metric -> the last step it was logged at
     params: dict[str, str] = field(default_factory=dict)  # the resolved config, as logged
+    # What the run computes apart from the code version (the `hiqc.identity_any_code` tag); None for a
+    # run recorded before runs carried identities.
+    identity: str | None = None
     # (step, value) pairs sorted by step, for FINISHED runs only: the EVAL_TASK_METRICS.
     histories: dict[str, History] = field(default_factory=dict)
 
@@ -218,6 +222,7 @@ def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
                 failure=tags.get(FAILURE_TAG),
                 last_steps={key: step for key, (step, _, _) in last_points(run).items()},
                 params=dict(run.data.params),
+                identity=tags.get(ANY_CODE_IDENTITY_TAG),
             )
         )
     return records, untagged

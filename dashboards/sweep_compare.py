@@ -1,8 +1,9 @@
 """Two sweeps side by side (`hiqc compare A B`): did a code change make any baseline better or worse?
 
 A run of sweep A and a run of sweep B are paired when they compute the same thing except for the code
-version: the same method, environment, resolved configuration (as logged in MLflow, less where the
-data was read from) and seed (:func:`pairing_key`). For each method and environment cell of both
+version (:func:`pairing_key`): the same method, environment and seed, and the same run identity without
+its source hash, or, where a run was recorded before runs carried identities, the same resolved
+configuration as logged in MLflow (less where the data was read from). For each method and environment cell of both
 sweeps' tables, over its paired runs at the step selection: A's mean, B's mean, and B - A with a 95%
 percentile-bootstrap CI that resamples the pairs (the seeds), and a verdict: better (the CI is above 0),
 worse (below 0) or no evidence. Training is bit-exact, so two sweeps of the same code give the same
@@ -28,9 +29,12 @@ BETTER, WORSE, NO_EVIDENCE = "better", "worse", "no evidence"
 LOCATION_PARAMS = frozenset({"dataset_dir"})
 
 
-def pairing_key(run: RunRecord) -> tuple:
-    """What a run computes, apart from the code version. Decided here alone, so that it can become the
-    sweep layer's run identity (without its source hash) once runs carry one."""
+def pairing_key(run: RunRecord, by_identity: bool) -> tuple:
+    """What a run computes, apart from the code version: (method, env, seed, what). `what` is the run's
+    identity without its source hash when `by_identity` (every run of both sweeps carries one), else its
+    logged params less the location ones."""
+    if by_identity:
+        return (run.method, run.env, run.seed, run.identity)
     params = tuple(sorted((key, value) for key, value in run.params.items() if key not in LOCATION_PARAMS))
     return (run.method, run.env, run.seed, params)
 
@@ -82,7 +86,9 @@ def compare_sweeps(
             f"sweeps {first_name!r} and {second_name!r} have no method and environment in common "
             f"({first_name}: {_cells_text(first_cells)}; {second_name}: {_cells_text(second_cells)})"
         )
-    first_scores, second_scores = _used_scores(first_runs, first_table), _used_scores(second_runs, second_table)
+    by_identity = all(run.identity for run in (*first_runs.runs, *second_runs.runs))
+    first_scores = _used_scores(first_runs, first_table, by_identity)
+    second_scores = _used_scores(second_runs, second_table, by_identity)
     cells = []
     for env in first_table.envs:
         for column in first_table.columns:
@@ -176,11 +182,15 @@ def _with_runs(table: ResultTable) -> set[tuple[str, Column]]:
     return {key for key, cell in table.cells.items() if cell.status_counts[MISSING] < cell.expected_seeds}
 
 
-def _used_scores(sweep: SweepRuns, table: ResultTable) -> dict[tuple[str, Column], dict[tuple, float]]:
+def _used_scores(
+    sweep: SweepRuns, table: ResultTable, by_identity: bool
+) -> dict[tuple[str, Column], dict[tuple, float]]:
     """Each cell's used runs' scores, by pairing key."""
     runs = {(run.env, column_of(run), run.seed): run for run in sweep.runs}
     return {
-        (env, column): {pairing_key(runs[(env, column, seed)]): score for seed, score in zip(cell.seeds, cell.scores)}
+        (env, column): {
+            pairing_key(runs[(env, column, seed)], by_identity): score for seed, score in zip(cell.seeds, cell.scores)
+        }
         for (env, column), cell in table.cells.items()
     }
 

@@ -166,11 +166,11 @@ def test_two_methods_of_one_sweep_are_still_compared_with_methods(storage, capsy
     assert out.splitlines()[0].split() == ["Task", "HiQC", "GCBC", "HiQC", "-", "GCBC"]
 
 
-def test_runs_pair_on_their_resolved_config_less_where_the_data_was_read():
+def test_runs_pair_on_their_identity_else_their_resolved_config_less_where_the_data_was_read():
     from dashboards.fetch import RunRecord
     from dashboards.sweep_compare import pairing_key
 
-    def run(**params):
+    def run(identity=None, **params):
         return RunRecord(
             run_id="r",
             name="n",
@@ -186,7 +186,15 @@ def test_runs_pair_on_their_resolved_config_less_where_the_data_was_read():
             failure=None,
             last_steps={},
             params=params,
+            identity=identity,
         )
 
-    assert pairing_key(run(steps="1000", dataset_dir="/a")) == pairing_key(run(steps="1000", dataset_dir="/b"))
-    assert pairing_key(run(steps="1000")) != pairing_key(run(steps="2000"))
+    by_params = dict(by_identity=False)
+    assert pairing_key(run(steps="1000", dataset_dir="/a"), **by_params) == pairing_key(
+        run(steps="1000", dataset_dir="/b"), **by_params
+    )
+    assert pairing_key(run(steps="1000"), **by_params) != pairing_key(run(steps="2000"), **by_params)
+    # With identities, they decide: a param logged in another format still pairs, another identity not.
+    same, reformatted = run("id1", lr="0.0003"), run("id1", lr="3e-4")
+    assert pairing_key(same, by_identity=True) == pairing_key(reformatted, by_identity=True)
+    assert pairing_key(same, by_identity=True) != pairing_key(run("id2", lr="0.0003"), by_identity=True)
