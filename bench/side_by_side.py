@@ -217,7 +217,9 @@ def train(harness: Harness, impl: str, batches: str, seed: int, steps: int, snap
         for target in snapshots:
             while step < target:
                 n = min(harness.config["log_every"], target - step)
-                state, _ = updates.setdefault(n, make_update(agent, n))(state, harness.data)
+                if n not in updates:
+                    updates[n] = make_update(agent, n)
+                state, _ = updates[n](state, harness.data)
                 step += n
             save_snapshot(run_dir, step, state.params, state.target_params)
         return
