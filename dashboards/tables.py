@@ -81,7 +81,12 @@ def step_text(table: ResultTable) -> str:
     """Which evaluation of each run the table holds."""
     if table.step == "final":
         steps = table.selected_steps
-        at = f"step {steps[0]:,}" if len(steps) == 1 else f"steps {steps[0]:,} to {steps[-1]:,}"
+        if not steps:  # a table whose runs all failed or are missing (an environment's per-goal table)
+            at = "no run finished"
+        elif len(steps) == 1:
+            at = f"step {steps[0]:,}"
+        else:
+            at = f"steps {steps[0]:,} to {steps[-1]:,}"
         when = f"the final evaluation of each run ({at})"
     elif table.step == "best":
         when = (

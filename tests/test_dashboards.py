@@ -608,3 +608,15 @@ def test_an_export_directory_that_holds_anything_is_refused_and_replaced_with_fo
 
     assert cli.main(["report", "--experiment", "unit-sweep", "--tracking-uri", store, "--force"]) == 2
     assert "--force replaces an --export directory" in capsys.readouterr().err
+
+
+def test_the_step_text_of_a_table_without_a_finished_run():
+    """An environment whose runs all failed still gets its per-goal table, whose caption names no step."""
+    from types import SimpleNamespace
+
+    from dashboards.tables import step_text
+
+    assert step_text(SimpleNamespace(step="final", selected_steps=())) == (
+        "the final evaluation of each run (no run finished)"
+    )
+    assert "(step 1,000)" in step_text(SimpleNamespace(step="final", selected_steps=(1000,)))
