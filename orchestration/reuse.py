@@ -20,6 +20,7 @@ from hiqc.schema import (
     LEFT_SWEEP_TAG,
     REUSED_FROM_TAG,
     RUN_IDENTITY_TAG,
+    RUN_KEY_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SPEC_ARTIFACT,
     SWEEP_TAG,
@@ -39,7 +40,6 @@ from orchestration.tracking import (
     one_line,
     redact_uri,
     run_tags,
-    runs_of_key,
     sweep_runs,
 )
 
@@ -186,6 +186,22 @@ def copy_run(source: Source, client, experiment_id: str, run: RunSpec, spec_text
     return run_id
 
 
+def runs_by_key(client, experiment_id: str) -> dict[str, list]:
+    """The active MLflow runs of the experiment by run key, each key's oldest first (ties by run id), as
+    `runs_of_key` gives them, in one paged search instead of one search per run."""
+    runs, token = {}, None
+    while True:
+        page = client.search_runs([experiment_id], max_results=RUNS_PAGE_SIZE, page_token=token)
+        for run in page:
+            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), []).append(run)
+        token = page.token
+        if not token:
+            return {
+                key: sorted(found, key=lambda run: (run.info.start_time, run.info.run_id))
+                for key, found in runs.items()
+            }
+
+
 def take_finished(
     sweep: Sweep,
     client,
@@ -203,7 +219,8 @@ def take_finished(
 
     if sweep.spec.reuse == "never":
         return 0
-    recorded = {run.key: runs_of_key(client, experiment_id, run.key) for run in sweep.runs}
+    by_key = runs_by_key(client, experiment_id)
+    recorded = {run.key: by_key.get(run.key, []) for run in sweep.runs}
     wanted = [run for run in sweep.runs if all(is_unfinished_copy(found) for found in recorded[run.key])]
     if not wanted:
         return 0
@@ -233,8 +250,9 @@ def follow_the_spec(sweep: Sweep, client, experiment_id: str) -> None:
         if key not in keys:
             client.set_tag(found.info.run_id, LEFT_SWEEP_TAG, sweep.name)
             client.delete_tag(found.info.run_id, SWEEP_TAG)
+    by_key = runs_by_key(client, experiment_id)
     for key in keys:
-        for found in runs_of_key(client, experiment_id, key):
+        for found in by_key.get(key, []):
             if found.data.tags.get(LEFT_SWEEP_TAG) == sweep.name:
                 client.set_tag(found.info.run_id, SWEEP_TAG, sweep.name)
                 client.delete_tag(found.info.run_id, LEFT_SWEEP_TAG)
