@@ -24,7 +24,6 @@ constant-std actor builds (a diagonal Normal) takes its place.
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import pickle
@@ -40,6 +39,7 @@ import numpy as np
 from scipy import stats
 
 from bench import common, fidelity
+from hiqc.data.generate.maze import bfs_distances
 from hiqc.errors import HiqcError, fail
 
 CONFIGURATION = "pointmaze-medium-1000ep-45k"
@@ -284,7 +284,7 @@ class MazeGrid:
         info = env.task_infos[task - 1]
         self.goal_ij, self.start_ij = tuple(info["goal_ij"]), tuple(info["init_ij"])
         self.goal_xy = np.asarray(info["goal_xy"], np.float32)
-        self.distance = self.breadth_first(self.goal_ij)
+        self.distance = bfs_distances(self.maze, self.goal_ij)
         unit = env._maze_unit
         points, cells = [], []
         for cell in self.distance:
@@ -302,16 +302,6 @@ class MazeGrid:
             n = (cell[0] + di, cell[1] + dj)
             if self.maze[n] == 0:
                 yield n
-
-    def breadth_first(self, source) -> dict:
-        distance, queue = {source: 0}, collections.deque([source])
-        while queue:
-            cell = queue.popleft()
-            for n in self.neighbours(cell):
-                if n not in distance:
-                    distance[n] = distance[cell] + 1
-                    queue.append(n)
-        return distance
 
     def path_direction(self, point, cell) -> np.ndarray:
         if cell == self.goal_ij:

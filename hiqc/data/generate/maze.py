@@ -26,8 +26,8 @@ def maze_cells(maze_map: np.ndarray) -> tuple[list[tuple[int, int]], list[tuple[
     return empty, vertices
 
 
-def cells_at_distance(maze_map: np.ndarray, start: tuple[int, int], distance: int) -> list[tuple[int, int]]:
-    """Empty cells exactly `distance` BFS steps from `start` (4-connected), in BFS discovery order."""
+def bfs_distances(maze_map: np.ndarray, start: tuple[int, int]) -> dict[tuple[int, int], int]:
+    """Each empty cell reachable from `start` (4-connected) with its BFS distance, in discovery order."""
     dist = {start: 0}
     queue = [start]
     for i, j in queue:  # the list grows while we iterate: a plain BFS queue
@@ -36,7 +36,12 @@ def cells_at_distance(maze_map: np.ndarray, start: tuple[int, int], distance: in
             if inside and maze_map[ni, nj] == 0 and (ni, nj) not in dist:
                 dist[(ni, nj)] = dist[(i, j)] + 1
                 queue.append((ni, nj))
-    return [cell for cell in queue if dist[cell] == distance]
+    return dist
+
+
+def cells_at_distance(maze_map: np.ndarray, start: tuple[int, int], distance: int) -> list[tuple[int, int]]:
+    """Empty cells exactly `distance` BFS steps from `start` (4-connected), in BFS discovery order."""
+    return [cell for cell, d in bfs_distances(maze_map, start).items() if d == distance]
 
 
 def maze_episode(spec: DatasetSpec, episode_steps: int, seeds: Seeds) -> Episode:
