@@ -7,7 +7,6 @@ from __future__ import annotations
 import re
 import signal
 import subprocess
-import tempfile
 
 import pytest
 from test_sweep_run import BIN, SWEEP_TIMEOUT_S, hiqc, resumed_steps, runs_of, write_spec
@@ -29,16 +28,14 @@ def losses(store: str, run_id: str) -> list[tuple[int, float]]:
     return sorted((m.step, m.value) for m in MlflowClient(store).get_metric_history(run_id, train_metric("total_loss")))
 
 
-def trial_process():
-    """The trial's worker: the Ray worker running a Tune trial in this test's temp directory (Ray's
-    processes inherit the driver's environment; other sessions on the machine have their own)."""
+def trial_process(driver: subprocess.Popen):
+    """The trial's worker: the Ray worker running a Tune trial under this test's driver. The driver
+    starts its local Ray, so the worker is one of its descendants, whatever else runs on the machine."""
     import psutil
 
-    for process in psutil.process_iter(["cmdline"]):
+    for process in psutil.Process(driver.pid).children(recursive=True):
         try:
-            if "ImplicitFunc" in " ".join(process.info["cmdline"] or []) and (
-                process.environ().get("TMPDIR") == tempfile.gettempdir()
-            ):
+            if "ImplicitFunc" in " ".join(process.cmdline()):
                 return process
         except (psutil.NoSuchProcess, psutil.AccessDenied):
             continue
@@ -65,7 +62,7 @@ def test_a_sigtermed_trial_checkpoints_and_retries_from_where_it_stopped(tmp_pat
             return runs and max((step for step, _ in losses(server, runs[0].info.run_id)), default=0) > 2000
 
         wait_until(past_the_first_checkpoint, SWEEP_TIMEOUT_S, "step 2250", interval=0.05)
-        wait_until(trial_process, 30, "the trial's worker").send_signal(signal.SIGTERM)
+        wait_until(lambda: trial_process(driver), 30, "the trial's worker").send_signal(signal.SIGTERM)
         assert driver.wait(SWEEP_TIMEOUT_S) == 0, log.read_text()[-6000:]  # max_failures 0: not a failure
     finally:
         if driver.poll() is None:
