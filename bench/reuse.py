@@ -20,7 +20,7 @@ from bench import common
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER_SWEEPS = ("paper_main", "ablation_flow", "sensitivity_chunk", "sensitivity_subgoal")
-# The paper's rate (README, "GPU-hours for the paper's 324 runs"): ~1.5 h per run of 10^6 steps.
+# The paper's rate (docs/results.md, "What the study costs"): ~1.5 h per run of 10^6 steps.
 PAPER_STEPS_PER_S = 185.0
 
 

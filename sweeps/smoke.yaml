@@ -1,5 +1,5 @@
 # The README's first sweep: a few methods on a small, offline-generated pointmaze dataset with small
-# networks, two seeds each. About 5 minutes on a 2-core laptop:
+# networks, two seeds each. Under 10 minutes on a laptop's CPU (docs/results.md):
 #   hiqc sweep run sweeps/smoke.yaml
 # It prints where to browse the results (an MLflow server over the sweep's SQLite file).
 name: smoke
