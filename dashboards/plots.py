@@ -15,8 +15,9 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
-from dashboards.aggregate import Column, Curve, ResultTable, SensitivityCurve, axis_value_sort_key
+from dashboards.aggregate import Column, ResultTable
 from dashboards.bootstrap import Estimate
+from dashboards.curves import Curve, SensitivityCurve, axis_value_sort_key
 from dashboards.names import axis_name, env_name, method_name
 from dashboards.paper import PaperComparison
 from dashboards.suite_metrics import SuiteSummary

@@ -24,14 +24,9 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
-from dashboards.aggregate import (
-    ResultTable,
-    StepSelection,
-    build_table,
-    learning_curves,
-    sensitivity_curves,
-)
+from dashboards.aggregate import ResultTable, StepSelection, build_table
 from dashboards.bootstrap import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
+from dashboards.curves import learning_curves, sensitivity_curves
 from dashboards.export import check_export_directory, write_export
 from dashboards.fetch import SweepRuns, load_runs
 from dashboards.goals import goal_tables, goals_csv, goals_latex, goals_markdown
