@@ -24,12 +24,8 @@ class Agent(abc.ABC):
     """Base class of the methods. Subclasses set `name` and `target_networks` and implement
     `build_networks`, `example_inputs`, `sampler_config`, `loss` and `act`.
 
-    Each subclass's docstring lists the config keys it reads. Every one reads `hidden_dims` (the MLP
-    widths), `batch_size` and `discount` (γ, also the geometric goal offsets' rate); the training loop
-    reads `lr` (Adam) and `target_rate` (the Polyak rate of `target_networks`). A goal mixture
-    `<prefix>` is the keys `<prefix>_p_cur`, `_p_traj`, `_p_rand` (probabilities of the current state,
-    a future state of the same trajectory, a random dataset state) and `_geom_sample` (future offsets
-    geometric rather than uniform); `value` is the mixture of value goals, `actor` of actor goals."""
+    Each subclass's module declares the config keys it reads beyond the shared ones in its `KEYS`
+    (`hiqc.config_keys` says how, and holds the shared keys)."""
 
     name: ClassVar[str]
     # Networks with a Polyak-averaged copy in `target_params`.

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from hiqc.agents.base import Agent
+from hiqc.config_keys import COUNT, FRACTION, Default, Key
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import (
     FlowField,
@@ -30,6 +31,18 @@ from hiqc.nets import (
     flow_sample,
     gaussian_log_prob,
     value_ensemble,
+)
+
+# QChunking's, besides its subclass's. The `value` goal mixture is the goals of V and the critics.
+KEYS = (
+    Key("backup_quantile", 0.9, FRACTION, "κ_b: V learns this quantile of the target critic over the policy's chunk"),
+    Key("q_agg", "mean", ("mean", "min"), "how the critic's members combine (decisions: q_agg mean where unscripted)"),
+    Key("best_of_n", 32, COUNT, "flow samples scored by the critic per action choice"),
+    Key("flow_steps", 10, COUNT, "Euler steps of a flow sample (decisions: flow steps)"),
+    # The paper's baseline tables (the DQC repo): γ = 0.999 and uniform future value goals (decisions:
+    # QC/DQC uniform value goals).
+    Default("discount", 0.999),
+    Default("value_geom_sample", False),
 )
 
 # q̂ is clipped before its logit: sigmoid outputs round to exactly 0 or 1 in float32 (decisions: clipped logit).
@@ -108,13 +121,6 @@ class QChunking(Agent):
 
     Networks: `value` V(s, g), `critic` Q_e(s, g, a_{i:i+h_a}) with a target copy, `actor` the goal-free
     flow over h_a actions, plus `critic_networks()` of the subclass.
-
-    Config keys (besides the subclass's):
-        backup_quantile: κ_b, the quantile of the target critic over the policy's chunk that V learns.
-        q_agg: how the critic's members combine, "mean" or "min" (decisions: q_agg mean where unscripted).
-        best_of_n: flow samples scored by the critic per action choice.
-        flow_steps: Euler steps of a flow sample.
-        `value` goal mixture: the goals of V and the critics (decisions: QC/DQC uniform value goals).
     """
 
     target_networks = ("critic",)

@@ -15,8 +15,19 @@ import jax.numpy as jnp
 import optax
 
 from hiqc.agents.base import Agent
+from hiqc.config_keys import COUNT, NON_NEGATIVE, Default, Key
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import MLP, GaussianActor, ddpgbc_actor_loss, ensemble, gaussian_log_prob
+
+# The `value` goal mixture is the contrastive positives, the `actor` one the goals the actor is trained toward.
+KEYS = (
+    Key("latent_dim", 512, COUNT, "d: the width of the encoders' outputs φ and ψ"),
+    Key("alpha", 0.1, NON_NEGATIVE, "the weight of the BC term in DDPG+BC"),
+    # Positives are future states of the row's own trajectory (decisions: CRL future-state positives).
+    Default("value_p_cur", 0.0),
+    Default("value_p_traj", 1.0),
+    Default("value_p_rand", 0.0),
+)
 
 
 class ContrastiveEncoders(nn.Module):
@@ -33,13 +44,6 @@ class ContrastiveEncoders(nn.Module):
 
 
 class CRL(Agent):
-    """Config keys:
-    latent_dim: width d of the encoders' outputs phi and psi.
-    alpha: weight of the BC term in DDPG+BC.
-    `value` goal mixture: the contrastive positives (decisions: CRL future-state positives).
-    `actor` goal mixture: the goals the actor is trained toward.
-    """
-
     name = "crl"
 
     def build_networks(self):

@@ -10,16 +10,19 @@ import jax
 import optax
 
 from hiqc.agents.chunking import QChunking, expectile_bce
+from hiqc.config_keys import COUNT, FRACTION, AtMost, Key, keys_of
 from hiqc.nets import value_ensemble
+
+KEYS = (
+    *keys_of("chunking"),
+    Key("critic_horizon", 25, COUNT, "h: the chunk critic's actions and the TD window"),
+    Key("policy_horizon", 5, COUNT, "h_a: the actions the policy generates and executes, scored by `critic`"),
+    AtMost("policy_horizon", "critic_horizon", "the policy's chunk is a prefix of the critic's"),
+    Key("distill_expectile", 0.5, FRACTION, "κ_d: the expectile with which `critic` distils the chunk critic"),
+)
 
 
 class DQC(QChunking):
-    """Config keys (besides `QChunking`'s):
-    critic_horizon: h, the chunk critic's actions and the TD window.
-    policy_horizon: h_a <= h, the actions the policy generates and executes, scored by `critic`.
-    distill_expectile: κ_d, the expectile with which `critic` distils the chunk critic.
-    """
-
     name = "dqc"
 
     @property

@@ -10,10 +10,11 @@ from hiqc.agents.base import Agent
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, gaussian_log_prob
 
+# Only shared keys: the `actor` goal mixture is the goals the actor imitates toward.
+KEYS = ()
+
 
 class GCBC(Agent):
-    """Config keys: the `actor` goal mixture (the goals the actor imitates toward)."""
-
     name = "gcbc"
 
     def build_networks(self):

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.base import Agent
+from hiqc.config_keys import FRACTION, NON_NEGATIVE, Key
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import (
     GaussianActor,
@@ -20,15 +21,15 @@ from hiqc.nets import (
     value_ensemble,
 )
 
+# The `value` goal mixture is the goals of V and Q, the `actor` one the actor's goals.
+KEYS = (
+    Key("expectile", 0.9, FRACTION, "the expectile of min_e Q̄ that V regresses on"),
+    Key("actor_loss", "ddpgbc", ("ddpgbc", "awr"), "how the actor is trained: DDPG+BC, or AWR on Q - V"),
+    Key("alpha", 0.3, NON_NEGATIVE, "the BC weight of DDPG+BC, or the AWR temperature (exp(alpha·A))"),
+)
+
 
 class GCIQL(Agent):
-    """Config keys:
-    expectile: the expectile of min_e Q̄ that V regresses on.
-    actor_loss: "ddpgbc" (DDPG+BC) or "awr".
-    alpha: the BC weight of DDPG+BC, or the AWR temperature (exp(alpha·A)).
-    `value` goal mixture: the goals of V and Q; `actor` goal mixture: the actor's goals.
-    """
-
     name = "gciql"
     # V has no target copy: only the critics are Polyak-averaged.
     target_networks = ("critic",)

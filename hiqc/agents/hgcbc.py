@@ -13,16 +13,23 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.hierarchy import Hierarchical
+from hiqc.config_keys import Key, keys_of
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, gaussian_log_prob
 
+KEYS = (
+    *keys_of("hierarchy"),
+    Key(
+        "hierarchy_reading",
+        "B",
+        ("B", "A"),
+        "B: HiQC's high level; A: BC at both levels toward raw subgoals, reading of the high-level keys "
+        "only subgoal_steps and the actor goal mixture (decisions: HGCBC reading B)",
+    ),
+)
+
 
 class HGCBC(Hierarchical):
-    """Config keys: `Hierarchical`'s, and
-    hierarchy_reading: "B" (HiQC's high level) or "A" (BC at both levels, raw subgoals; it reads
-        only `subgoal_steps` and the `actor` goal mixture of the high-level keys).
-    """
-
     name = "hgcbc"
 
     @property

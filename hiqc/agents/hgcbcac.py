@@ -5,13 +5,16 @@ i + k <= e(i), and each query's k actions run open-loop before the high level is
 """
 
 from hiqc.agents.hgcbc import HGCBC
+from hiqc.config_keys import COUNT, AtMost, Key, keys_of
+
+KEYS = (
+    *keys_of("hgcbc"),
+    Key("chunk_size", 5, COUNT, "k: the actions of one low-level query"),
+    AtMost("chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for"),
+)
 
 
 class HGCBCAC(HGCBC):
-    """Config keys: `HGCBC`'s, and
-    chunk_size: k <= subgoal_steps, the actions of one low-level query.
-    """
-
     name = "hgcbcac"
 
     @property

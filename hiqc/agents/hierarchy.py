@@ -13,8 +13,18 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.base import Agent
+from hiqc.config_keys import COUNT, FRACTION, Key, keys_of
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, GoalRep, awr_weights, gaussian_log_prob, length_normalize, value_ensemble
+
+# `Hierarchical`'s, besides its subclass's. The `value` goal mixture is V_H's goals, the `actor` one π_H's.
+KEYS = (
+    *keys_of("hiql", "rep_dim", "high_alpha", "awr_form"),  # HIQL's φ and high actor
+    Key("subgoal_steps", 25, COUNT, "c: the length of V_H's windows and how far ahead π_H's subgoal lies"),
+    Key("high_expectile", 0.5, FRACTION, "the IVL expectile of V_H (decisions: two expectiles)"),
+    Key("window_reward", "discounted_sum", ("discounted_sum", "single"), "(decisions: summed window reward)"),
+    Key("goal_rep_input", "state_goal", ("state_goal", "goal"), "φ's input (decisions: φ reads state and goal)"),
+)
 
 
 def window_returns(steps, successes, one_step_rewards, discount: float, form: str):
@@ -29,18 +39,7 @@ def window_returns(steps, successes, one_step_rewards, discount: float, form: st
 
 
 class Hierarchical(Agent):
-    """φ, V_H (with a target copy of its MLPs) and π_H, their losses, and the subgoal a policy acts toward.
-
-    Config keys (besides the subclass's):
-        subgoal_steps: c, the length of V_H's windows and how far ahead π_H's subgoal lies.
-        rep_dim: width of φ's latent, which π_H predicts.
-        high_expectile: the IVL expectile of V_H (decisions: two expectiles).
-        high_alpha: π_H's AWR temperature; awr_form: "multiply" or "divide" (decisions: AWR multiplies
-            the advantage).
-        window_reward: "discounted_sum" or "single" (decisions: summed window reward).
-        goal_rep_input: φ's input, "state_goal" or "goal" (decisions: φ reads state and goal).
-        `value` goal mixture: V_H's goals; `actor` goal mixture: π_H's goals.
-    """
+    """φ, V_H (with a target copy of its MLPs) and π_H, their losses, and the subgoal a policy acts toward."""
 
     target_networks = ("high_value",)
 

@@ -20,21 +20,39 @@ import jax.numpy as jnp
 
 from hiqc.agents.chunking import ChunkPolicy
 from hiqc.agents.hierarchy import Hierarchical, window_returns
+from hiqc.config_keys import COUNT, FRACTION, NON_NEGATIVE, AtMost, Key, keys_of
 from hiqc.nets import ValueHead, expectile_loss, value_ensemble
+
+KEYS = (
+    *keys_of("hierarchy"),
+    *keys_of("chunking", "flow_steps"),
+    Key("chunk_size", 5, COUNT, "k: the actions of a chunk, Q_L's input and its k-step window"),
+    AtMost("chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for"),
+    Key("low_expectile", 0.5, FRACTION, "V_L's expectile of min_e Q̄_L (decisions: two expectiles)"),
+    Key("low_alpha", 3.0, NON_NEGATIVE, "π_L's AWR temperature"),
+    Key("policy", "flow", ("flow", "gaussian"), "π_L's kind (decisions: advantage-weighted flow matching)"),
+    Key(
+        "high_requery",
+        "chunk",
+        ("chunk", "subgoal"),
+        "query π_H before every chunk, or hold its subgoal for c // k chunks (decisions: re-query per chunk)",
+    ),
+    Key(
+        "low_value_goals",
+        "value_mixture",
+        ("value_mixture", "subgoal"),
+        "the goals Q_L and V_L learn toward (decisions: low-level value goals)",
+    ),
+    Key(
+        "low_critic_goal",
+        "latent",
+        ("latent", "raw"),
+        "Q_L and V_L read the goal's latent or the raw goal state (decisions: latent low-level goals)",
+    ),
+)
 
 
 class HiQC(Hierarchical):
-    """Config keys: `Hierarchical`'s, and
-    chunk_size: k <= subgoal_steps, the actions of a chunk (Q_L's input, the k-step window).
-    low_expectile: V_L's expectile of min_e Q̄_L (decisions: two expectiles).
-    low_alpha: π_L's AWR temperature.
-    policy: π_L's kind, "flow" or "gaussian" (decisions: advantage-weighted flow matching).
-    flow_steps: Euler steps of a flow sample (decisions: flow steps).
-    high_requery: "chunk" or "subgoal" (decisions: re-query per chunk).
-    low_value_goals: "value_mixture" or "subgoal" (decisions: low-level value goals).
-    low_critic_goal: "latent" or "raw" (decisions: latent low-level goals).
-    """
-
     name = "hiqc"
     target_networks = ("high_value", "low_critic")
 

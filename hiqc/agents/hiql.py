@@ -10,20 +10,27 @@ import jax
 import jax.numpy as jnp
 
 from hiqc.agents.base import Agent
+from hiqc.config_keys import COUNT, FRACTION, NON_NEGATIVE, Key
 from hiqc.data.sampler import SamplerConfig
 from hiqc.nets import GaussianActor, GoalRep, awr_weights, gaussian_log_prob, length_normalize, value_ensemble
 
+# The `value` goal mixture is the value's goals, the `actor` one the high actor's goals.
+KEYS = (
+    Key("subgoal_steps", 25, COUNT, "c: how far ahead the high actor's subgoal (the low actor's goal) lies"),
+    Key("rep_dim", 10, COUNT, "the width of the goal representation φ and of the high actor's latent"),
+    Key("expectile", 0.7, FRACTION, "the IVL expectile of the value"),
+    Key("high_alpha", 3.0, NON_NEGATIVE, "the high actor's AWR temperature"),
+    Key("low_alpha", 3.0, NON_NEGATIVE, "the low actor's AWR temperature"),
+    Key(
+        "awr_form",
+        "multiply",
+        ("multiply", "divide"),
+        "AWR weights exp(alpha·A) or exp(A/alpha) (decisions: AWR multiplies the advantage)",
+    ),
+)
+
 
 class HIQL(Agent):
-    """Config keys:
-    subgoal_steps: c, how far ahead the subgoal of the high actor (and the low actor's goal) lies.
-    rep_dim: width of the goal representation phi and of the high actor's latent.
-    expectile: the IVL expectile of the value.
-    high_alpha, low_alpha: the AWR temperatures of the high and low actors.
-    awr_form: "multiply" exp(alpha·A) or "divide" exp(A/alpha) (decisions: AWR multiplies the advantage).
-    `value` goal mixture: the value's goals; `actor` goal mixture: the high actor's goals.
-    """
-
     name = "hiql"
     target_networks = ("value",)
 

@@ -6,14 +6,16 @@ One chunk critic Q_e(s, g, a_{i:i+h}) over the same h actions the policy execute
 """
 
 from hiqc.agents.chunking import QChunking, expectile_bce
+from hiqc.config_keys import COUNT, FRACTION, Key, keys_of
+
+KEYS = (
+    *keys_of("chunking"),
+    Key("chunk_size", 5, COUNT, "h = h_a: the actions of the critic's chunk, the TD window and the executed chunk"),
+    Key("critic_expectile", 0.5, FRACTION, "the expectile weight of the critic's BCE (decisions: QC critic expectile)"),
+)
 
 
 class QC(QChunking):
-    """Config keys (besides `QChunking`'s):
-    chunk_size: h = h_a, the actions of the critic's chunk, the TD window and the executed chunk.
-    critic_expectile: the expectile weight of the critic's BCE (decisions: QC critic expectile).
-    """
-
     name = "qc"
 
     @property
