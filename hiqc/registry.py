@@ -1,150 +1,37 @@
-"""The one table of methods: agent class, defaults, and the paper's per-domain hyperparameters.
+"""The one table of methods: each one's agent class and the paper's per-domain values.
 
-`resolve(method, dataset_id, overrides)` gives the full config of one run: shared defaults, then the
-method's defaults, then its values for the dataset's domain, then the caller's overrides. Every value is
-type-checked against its default and range, choices are checked, and so are the orders between keys
-(`AT_MOST`); any problem is a one-line error naming the key and what is allowed. An agent's module (and
-with it JAX) is imported only when a run builds the agent.
+A key's default, the values it allows and its meaning are declared once, in its agent's module (or in
+`hiqc.config_keys` for the keys every run has); the tables here hold only what the paper sets per domain.
+`resolve(method, dataset_id, *layers)` gives the full config of one run: the declared defaults, then the
+method's values for the dataset's domain, then the layers of overrides in order, each named by where it
+was written (a spec field, or None for `--set` and a caller's dict), so an unknown key or a bad value is
+one line naming that place and what is allowed. An agent's module (and with it JAX) is imported only when
+a run builds the agent.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import json
-import math
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any, NamedTuple
 
+from hiqc.config_keys import SHARED_KEYS, AtMost, Declaration, Default, Key, check_shared_relations, keys_of
 from hiqc.data import DOMAINS, domain_of, validate_dataset_id
-from hiqc.errors import fail
+from hiqc.errors import HiqcError, fail
 
 if TYPE_CHECKING:
     from hiqc.agents.base import Agent
 
-# Settings of every run (the paper's shared table). None means "not set" (any value of the right kind).
-SHARED: dict[str, Any] = {
-    "method": "",
-    "env": "",
-    "dataset_dir": None,
-    "seed": 0,
-    # training length and bookkeeping
-    "steps": 1_000_000,
-    "log_every": 5_000,  # gradient steps per jitted call; metrics are fetched once per call
-    "eval_every": 100_000,
-    "eval_episodes": 50,  # per task
-    "eval_at_start": False,
-    "checkpoint_every": 50_000,
-    # optimization
-    "batch_size": 1024,
-    "lr": 3e-4,
-    "target_rate": 0.005,
-    "discount": 0.99,
-    "hidden_dims": [512, 512, 512],
-    # value goals (p_cur, p_traj, p_rand), geometric; actor goals (0, 1, 0), uniform
-    "value_p_cur": 0.2,
-    "value_p_traj": 0.5,
-    "value_p_rand": 0.3,
-    "value_geom_sample": True,
-    "actor_p_cur": 0.0,
-    "actor_p_traj": 1.0,
-    "actor_p_rand": 0.0,
-    "actor_geom_sample": False,
-}
-
-# Keys whose value must be one of a few strings.
-CHOICES: dict[str, tuple[str, ...]] = {
-    "actor_loss": ("ddpgbc", "awr"),
-    "q_agg": ("mean", "min"),
-    "policy": ("flow", "gaussian"),
-    "high_requery": ("chunk", "subgoal"),
-    "goal_rep_input": ("state_goal", "goal"),
-    "window_reward": ("discounted_sum", "single"),
-    "low_value_goals": ("value_mixture", "subgoal"),
-    "awr_form": ("multiply", "divide"),
-    "low_critic_goal": ("latent", "raw"),
-    "hierarchy_reading": ("B", "A"),
-}
-
-# Keys that may be None in SHARED but take a value of this type when set.
-OPTIONAL_TYPES: dict[str, type] = {"dataset_dir": str}
-
-
-@dataclasses.dataclass(frozen=True)
-class Range:
-    """The values a numeric key allows; its type is its default's (an integer or a float)."""
-
-    low: float
-    high: float = math.inf
-    low_open: bool = False
-    high_open: bool = False
-
-    def __contains__(self, value: float) -> bool:
-        above = value > self.low if self.low_open else value >= self.low
-        below = value < self.high if self.high_open else value <= self.high
-        return above and below
-
-    def __str__(self) -> str:
-        if self.high == math.inf:
-            return f"{'>' if self.low_open else '>='} {self.low:g}"
-        return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
-
-
-COUNT = Range(1)
-NON_NEGATIVE = Range(0)
-POSITIVE = Range(0, low_open=True)
-PROBABILITY = Range(0, 1)
-FRACTION = Range(0, 1, low_open=True, high_open=True)  # expectiles, quantiles, discounts
-RATE = Range(0, 1, low_open=True)  # Polyak rates
-
-# The range of every numeric key of every method, checked by `resolve` (so by the spec's validation,
-# `--set` and `hiqc config` alike); a test checks that no numeric key of any method is left out.
-RANGES: dict[str, Range] = {
-    **dict.fromkeys(
-        (
-            "steps",
-            "log_every",
-            "eval_every",
-            "eval_episodes",
-            "checkpoint_every",
-            "batch_size",
-            "subgoal_steps",
-            "rep_dim",
-            "latent_dim",
-            "chunk_size",
-            "critic_horizon",
-            "policy_horizon",
-            "best_of_n",
-            "flow_steps",
-        ),
-        COUNT,
-    ),
-    "seed": NON_NEGATIVE,
-    "lr": POSITIVE,
-    "target_rate": RATE,
-    "discount": FRACTION,
-    **dict.fromkeys(
-        ("value_p_cur", "value_p_traj", "value_p_rand", "actor_p_cur", "actor_p_traj", "actor_p_rand"), PROBABILITY
-    ),
-    **dict.fromkeys(
-        ("expectile", "high_expectile", "low_expectile", "critic_expectile", "distill_expectile", "backup_quantile"),
-        FRACTION,
-    ),
-    # AWR temperatures and the DDPG+BC / contrastive weights: 0 turns the term off.
-    **dict.fromkeys(("alpha", "high_alpha", "low_alpha"), NON_NEGATIVE),
-}
-
-
-# Keys that must not exceed another key, with the reason; checked for every method that has both.
-AT_MOST: tuple[tuple[str, str, str], ...] = (
-    ("chunk_size", "subgoal_steps", "a chunk must not run past the subgoal it heads for"),
-    ("policy_horizon", "critic_horizon", "the policy's chunk is a prefix of the critic's"),
-)
+# What a run's `method` and `env` are chosen by; no override sets them.
+CHOSEN_BY_ARGUMENTS = {"method": "--method", "env": "--env"}
 
 
 @dataclasses.dataclass(frozen=True)
 class Method:
     agent: str  # "<module>.<class>" under hiqc/agents/
-    defaults: dict[str, Any]
     domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
 
     def agent_class(self) -> type[Agent]:
@@ -152,6 +39,35 @@ class Method:
         `hiqc sweep validate|status`) never imports JAX."""
         module, name = self.agent.split(".")
         return getattr(importlib.import_module(f"hiqc.agents.{module}"), name)
+
+    @functools.cached_property
+    def declared(self) -> Declared:
+        """The shared keys and the agent module's `KEYS`, read without importing the module."""
+        return Declared.of(SHARED_KEYS + keys_of(self.agent.split(".")[0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class Declared:
+    """A method's keys by name, their defaults with where each was set, and the orders between keys."""
+
+    keys: dict[str, Key]
+    defaults: dict[str, tuple[Any, str]]  # key -> (value, source)
+    orders: tuple[AtMost, ...]
+
+    @classmethod
+    def of(cls, declarations: Iterable[Declaration]) -> Declared:
+        keys, defaults, orders = {}, {}, []
+        for item in declarations:
+            if isinstance(item, Key):
+                if item.name in keys:
+                    raise ValueError(f"config key {item.name!r} is declared twice")
+                keys[item.name] = item
+                defaults[item.name] = (item.default, "default")
+            elif isinstance(item, Default):
+                defaults[item.name] = (keys[item.name].check(item.value), "method default")
+            else:
+                orders.append(item)
+        return cls(keys, defaults, tuple(orders))
 
 
 def per_domain(**columns: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -167,54 +83,35 @@ def by_domain(pointmaze, antmaze, humanoidmaze, cube, scene, puzzle) -> dict[str
     return dict(pointmaze=pointmaze, antmaze=antmaze, humanoidmaze=humanoidmaze, cube=cube, scene=scene, puzzle=puzzle)
 
 
-HIGH_LEVEL = {"subgoal_steps": 25, "rep_dim": 10, "high_alpha": 3.0, "awr_form": "multiply"}
-
-# QC and DQC (the paper's baseline tables; DQC repo): γ = 0.999 and uniform future value goals
-# (decisions: QC/DQC uniform value goals); best-of-N acting over flow samples.
-Q_CHUNKING = {
-    "discount": 0.999,
-    "value_geom_sample": False,
-    "backup_quantile": 0.9,
-    "q_agg": "mean",
-    "best_of_n": 32,
-    "flow_steps": 10,
-}
+# QC and DQC (the paper's baseline tables; DQC repo).
 BACKUP_QUANTILE = by_domain(0.9, 0.9, 0.5, 0.93, 0.9, 0.7)
 Q_AGG = by_domain("mean", "mean", "mean", "min", "mean", "mean")  # decisions: q_agg mean where unscripted
 
 # HiQC's high level, shared by HGCBC/HGCBCAC (the paper's HiQC tables; decisions: HGCBC reading B).
-HIERARCHY = {**HIGH_LEVEL, "high_expectile": 0.5, "window_reward": "discounted_sum", "goal_rep_input": "state_goal"}
 HIQC_SUBGOAL_STEPS = by_domain(25, 25, 100, 10, 10, 10)
 HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
 
 METHODS: dict[str, Method] = {
-    "gcbc": Method("gcbc.GCBC", {}, {}),
+    "gcbc": Method("gcbc.GCBC", {}),
     "crl": Method(
         "crl.CRL",
-        # decisions: CRL future-state positives.
-        {"alpha": 0.1, "value_p_cur": 0.0, "value_p_traj": 1.0, "value_p_rand": 0.0, "latent_dim": 512},
         per_domain(alpha=by_domain(0.03, 0.1, 0.1, 3.0, 3.0, 3.0)),
     ),
     "gciql": Method(
         "gciql.GCIQL",
-        {"expectile": 0.9, "alpha": 0.3, "actor_loss": "ddpgbc"},
         per_domain(alpha=by_domain(0.003, 0.3, 0.1, 1.0, 1.0, 1.0)),
     ),
     "hiql": Method(
         "hiql.HIQL",
-        {**HIGH_LEVEL, "expectile": 0.7, "low_alpha": 3.0},
         per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
     ),
     "qc": Method(
         "qc.QC",
-        # h = h_a = chunk_size (decisions: QC critic expectile).
-        {**Q_CHUNKING, "chunk_size": 5, "critic_expectile": 0.5},
         per_domain(backup_quantile=BACKUP_QUANTILE, q_agg=Q_AGG),
     ),
     "dqc": Method(
         "dqc.DQC",
-        {**Q_CHUNKING, "critic_horizon": 25, "policy_horizon": 5, "distill_expectile": 0.5},
         per_domain(
             policy_horizon=by_domain(5, 5, 1, 5, 5, 5),
             backup_quantile=BACKUP_QUANTILE,
@@ -224,27 +121,14 @@ METHODS: dict[str, Method] = {
     ),
     "hgcbc": Method(
         "hgcbc.HGCBC",
-        {**HIERARCHY, "hierarchy_reading": "B"},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
     ),
     "hgcbcac": Method(
         "hgcbcac.HGCBCAC",
-        {**HIERARCHY, "hierarchy_reading": "B", "chunk_size": 5},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
     ),
     "hiqc": Method(
         "hiqc.HiQC",
-        {
-            **HIERARCHY,
-            "chunk_size": 5,
-            "low_expectile": 0.5,
-            "low_alpha": 3.0,
-            "policy": "flow",
-            "flow_steps": 10,
-            "high_requery": "chunk",
-            "low_value_goals": "value_mixture",
-            "low_critic_goal": "latent",
-        },
         per_domain(
             subgoal_steps=HIQC_SUBGOAL_STEPS,
             chunk_size=HIQC_CHUNK_SIZE,
@@ -264,97 +148,84 @@ def method_names() -> list[str]:
     return list(METHODS)
 
 
-def check_value(key: str, value: Any, default: Any) -> Any:
-    """`value` converted to the kind of `default`, or a one-line error naming the key."""
-    if key in CHOICES:
-        if value not in CHOICES[key]:
-            fail(f"config key {key!r}: {value!r} is not allowed; choose one of {list(CHOICES[key])}")
-        return value
-    if default is None:
-        expected = OPTIONAL_TYPES.get(key)
-        if value is None or expected is None or isinstance(value, expected):
-            return value
-        fail(f"config key {key!r}: expected {expected.__name__} or null, got {value!r}")
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            fail(f"config key {key!r}: expected true or false, got {value!r}")
-        return value
-    if isinstance(default, (int, float)):
-        return in_range(key, number(key, value, default))
-    if isinstance(default, list):
-        if (
-            not isinstance(value, (list, tuple))
-            or not value
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-        ):
-            fail(f"config key {key!r}: expected a non-empty list of positive integers, got {value!r}")
-        return list(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            fail(f"config key {key!r}: expected a string, got {value!r}")
-        return value
-    return value
+class Layer(NamedTuple):
+    """Overrides written in one place: `name` is the spec field that holds them (an error about one of
+    its keys starts `<name>.<key>:`), or None for values given directly (`--set`, a caller's dict)."""
+
+    name: str | None
+    values: Mapping[str, Any]
 
 
-def number(key: str, value: Any, default: int | float) -> int | float:
-    """`value` as the kind of number `default` is; NaN and infinity are refused."""
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            fail(f"config key {key!r}: expected an integer, got {value!r}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        fail(f"config key {key!r}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        fail(f"config key {key!r}: expected a finite number, got {value!r}")
-    return float(value)
+@dataclasses.dataclass(frozen=True)
+class Resolution:
+    """A run's config, where each value was set (a default, the paper's table of a domain, a layer),
+    and the declared keys (their meanings)."""
+
+    config: dict[str, Any]
+    sources: dict[str, str]
+    keys: dict[str, Key]
 
 
-def in_range(key: str, value: int | float) -> int | float:
-    allowed = RANGES.get(key)
-    if allowed is not None and value not in allowed:
-        fail(f"config key {key!r} must be {allowed}, got {value!r}")
-    return value
+def resolve(
+    method: str, dataset_id: str, *layers: Layer | Mapping[str, Any] | None, reserved: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """The fully resolved, validated config of one run; see `resolution`."""
+    return resolution(method, dataset_id, *layers, reserved=reserved).config
 
 
-def defaults_for(method: str, dataset_id: str) -> dict[str, Any]:
-    """Shared defaults, then the method's defaults, then its per-domain values (no overrides)."""
+def resolution(
+    method: str, dataset_id: str, *layers: Layer | Mapping[str, Any] | None, reserved: Mapping[str, str] | None = None
+) -> Resolution:
+    """The config of `method` on `dataset_id` with `layers` applied in order (a plain mapping is an
+    unnamed layer). `reserved` maps keys no layer may set to what sets them instead; `method` and `env`
+    are always reserved."""
     if method not in METHODS:
         fail(f"unknown method {method!r}; allowed: {', '.join(METHODS)}")
     validate_dataset_id(dataset_id)
     entry = METHODS[method]
-    config = {**SHARED, **entry.defaults, **entry.domains.get(domain_of(dataset_id), {})}
+    declared = entry.declared
+    domain = domain_of(dataset_id)
+    config = {key: value for key, (value, _) in declared.defaults.items()}
+    sources = {key: source for key, (_, source) in declared.defaults.items()}
+    for key, value in entry.domains.get(domain, {}).items():
+        config[key], sources[key] = declared.keys[key].check(value), f"paper, {domain}"
     config.update(method=method, env=dataset_id)
-    return config
+    sources.update(CHOSEN_BY_ARGUMENTS)
+    reserved = {**CHOSEN_BY_ARGUMENTS, **(reserved or {})}
+    named = False
+    for layer in layers:
+        name, values = layer if isinstance(layer, Layer) else Layer(None, layer or {})
+        named = named or name is not None
+        for key, value in values.items():
+            config[key] = check_override(method, declared.keys, reserved, name, key, value)
+            sources[key] = name or "override"
+    try:
+        for order in declared.orders:
+            order.check(config)
+        check_shared_relations(config)
+    except HiqcError as err:
+        # No one field breaks an order between keys: name the run whose overrides do.
+        fail(f"the overrides of {method} on {dataset_id}: {err}" if named else str(err))
+    return Resolution(config, sources, declared.keys)
 
 
-def resolve(method: str, dataset_id: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The fully resolved, validated config of one run."""
-    config = defaults_for(method, dataset_id)
-    for key, value in (overrides or {}).items():
-        if key in ("method", "env"):
-            fail(f"config key {key!r} is chosen by --method/--env (or the sweep's methods/envs), not by an override")
-        if key not in config:
-            fail(
-                f"unknown config key {key!r} for method {method!r}; "
-                f"allowed: {', '.join(sorted(k for k in config if k not in ('method', 'env')))}"
-            )
-        config[key] = check_value(key, value, config[key])
-    check_common(config)
-    return config
-
-
-def check_common(config: dict[str, Any]) -> None:
-    """The constraints between keys (each key's own range is in RANGES)."""
-    for small, large, why in AT_MOST:
-        if small in config and large in config and config[small] > config[large]:
-            fail(f"config key {small!r} ({config[small]}) must be <= {large!r} ({config[large]}): {why}")
-    for key in ("eval_every", "checkpoint_every"):
-        if config[key] % config["log_every"]:
-            fail(f"config key {key!r} ({config[key]}) must be a multiple of 'log_every' ({config['log_every']})")
-    for prefix in ("value", "actor"):
-        probs = [config[f"{prefix}_p_{p}"] for p in ("cur", "traj", "rand")]
-        if abs(sum(probs) - 1.0) > 1e-6:
-            fail(f"config keys {prefix}_p_cur/_p_traj/_p_rand must sum to 1, got {probs}")
+def check_override(
+    method: str, keys: dict[str, Key], reserved: Mapping[str, str], layer: str | None, key: str, value: Any
+) -> Any:
+    """`value` checked against the declaration of `key`, or one line naming `<layer>.<key>` (or the key)."""
+    where = f"{layer}.{key}" if layer else f"config key {key!r}"
+    if key in reserved:
+        fail(f"{where}: set through {reserved[key]}, not as an override")
+    if key not in keys:
+        allowed = ", ".join(sorted(name for name in keys if name not in reserved))
+        unknown = f"{where}: unknown config key" if layer else f"unknown config key {key!r}"
+        fail(f"{unknown} for method {method!r}; allowed: {allowed}")
+    try:
+        return keys[key].check(value)
+    except HiqcError as err:
+        if layer is None:
+            raise
+        fail(f"{where}: {err}")
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:

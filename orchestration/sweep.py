@@ -180,18 +180,10 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
                 f"environments[{index}].source: {env.id} cannot be generated offline; use source 'ogbench' "
                 f"(the published files) or 'directory'"
             )
-    layers_everywhere = [("training", spec.training.as_overrides()), ("overrides", spec.overrides)]
-    override_fields = [
-        *layers_everywhere,
-        *((f"method_overrides.{method}", layer) for method, layer in spec.method_overrides.items()),
-        *((f"environments[{index}].overrides", env.overrides) for index, env in enumerate(spec.environments)),
-        ("grid", spec.grid),
-    ]
-    for path, layer in override_fields:
-        for key in layer:
-            if key in RESERVED_KEYS:
-                fail(f"{path}.{key}: set through the spec's {RESERVED_KEYS[key]!r}, not as an override")
+    from hiqc.registry import Layer, resolve
 
+    layers_everywhere = [Layer("training", spec.training.as_overrides()), Layer("overrides", spec.overrides)]
+    reserved = {key: f"the spec's {field!r}" for key, field in RESERVED_KEYS.items()}
     directory = storage_root(storage or spec.storage) / spec.name
     sweep = Sweep(spec=spec, text=text, directory=directory, trials=())
     grid_points = [dict(zip(spec.grid, values)) for values in itertools.product(*spec.grid.values())]
@@ -201,15 +193,14 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
             for point in grid_points:
                 layers = [
                     *layers_everywhere,
-                    (f"method_overrides.{method}", spec.method_overrides.get(method, {})),
-                    (f"environments[{env_index}].overrides", env.overrides),
-                    ("grid", point),
+                    Layer(f"method_overrides.{method}", spec.method_overrides.get(method, {})),
+                    Layer(f"environments[{env_index}].overrides", env.overrides),
+                    Layer("grid", point),
                 ]
-                overrides = {key: value for _, layer in layers for key, value in layer.items()}
-                config = resolve_layers(method, env.id, layers)
+                config = resolve(method, env.id, *layers, reserved=reserved)
                 # Keys and values as the registry normalized them (1 -> 1.0 for a float key), so two
                 # spellings of the same config give the same run key.
-                overrides = {key: config[key] for key in sorted(overrides)}
+                overrides = {key: config[key] for key in sorted({key for layer in layers for key in layer.values})}
                 dataset_dir = sweep.dataset_dir(env)
                 runs = [
                     RunSpec(
@@ -234,25 +225,3 @@ def check_method(method: str, path: str) -> None:
 
     if method not in METHODS:
         fail(f"{path}: unknown method {method!r}; allowed: {', '.join(METHODS)}")
-
-
-def resolve_layers(method: str, env: str, layers: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
-    """The resolved config of `layers` merged in order. An unknown key or a bad value is reported at the
-    spec field that sets it; a constraint between keys (which no single field breaks) names the run's
-    method and env."""
-    from hiqc.registry import check_value, defaults_for, resolve
-
-    defaults = defaults_for(method, env)
-    allowed = sorted(key for key in defaults if key not in RESERVED_KEYS)
-    for path, layer in layers:
-        for key, value in layer.items():
-            if key not in defaults:
-                fail(f"{path}.{key}: unknown config key for method {method!r}; allowed: {', '.join(allowed)}")
-            try:
-                check_value(key, value, defaults[key])
-            except HiqcError as err:
-                fail(f"{path}.{key}: {err}")
-    try:
-        return resolve(method, env, {key: value for _, layer in layers for key, value in layer.items()})
-    except HiqcError as err:
-        fail(f"the overrides of {method} on {env}: {err}")

@@ -12,8 +12,9 @@ import yaml
 
 from hiqc import yaml_safe
 from hiqc.cli import main
+from hiqc.config_keys import Range
 from hiqc.errors import HiqcError
-from hiqc.registry import METHODS, RANGES, defaults_for, resolve
+from hiqc.registry import METHODS, resolve
 from orchestration.sweep import parse_spec
 
 ENV = "pointmaze-large-navigate-v0"
@@ -34,12 +35,13 @@ def spec_text(**fields) -> str:
 
 def test_every_numeric_key_of_every_method_has_a_declared_range():
     for method in METHODS:
-        for key, value in defaults_for(method, ENV).items():
+        keys = METHODS[method].declared.keys
+        for key, value in resolve(method, ENV).items():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
-                assert key in RANGES, (method, key)
-                assert value in RANGES[key], (method, key, value)
+                assert isinstance(keys[key].allowed, Range), (method, key)
+                assert value in keys[key].allowed, (method, key, value)
             if any(word in key for word in BOUNDED_WORDS):
-                assert key in RANGES, (method, key)
+                assert isinstance(keys[key].allowed, Range), (method, key)
 
 
 @pytest.mark.parametrize(
