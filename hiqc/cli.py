@@ -28,9 +28,10 @@ def positive_int(text: str) -> int:
 
 
 def cmd_config(args) -> int:
-    from hiqc.registry import parse_overrides, resolve, to_json
+    from hiqc.registry import explain, parse_overrides, resolution, to_json
 
-    print(to_json(resolve(args.method, args.env, parse_overrides(args.set))))
+    resolved = resolution(args.method, args.env, parse_overrides(args.set))
+    print(explain(resolved) if args.explain else to_json(resolved.config))
     return 0
 
 
@@ -119,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--method", required=True)
     config.add_argument("--env", required=True, help="OGBench dataset id, e.g. pointmaze-large-navigate-v0")
     config.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    config.add_argument(
+        "--explain", action="store_true", help="a table instead: each key's value, where it was set, and its meaning"
+    )
     config.set_defaults(func=cmd_config)
 
     train = sub.add_parser("train", help="train one run, evaluating in the real environment")

@@ -228,6 +228,17 @@ def check_override(
         fail(f"{where}: {err}")
 
 
+def explain(resolved: Resolution) -> str:
+    """One line per key, sorted: its value (as JSON), where it was set, and its meaning."""
+    rows = [
+        (key, json.dumps(value), resolved.sources[key], resolved.keys[key].meaning)
+        for key, value in resolved.config.items()
+    ]
+    rows = [("key", "value", "set by", "meaning"), *sorted(rows)]
+    widths = [max(len(row[column]) for row in rows) for column in range(3)]
+    return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)) + "  " + row[3] for row in rows)
+
+
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """`key=value` strings (values in YAML/JSON syntax: 3, 0.5, true, [256, 256], flow) into a dict."""
     import reprlib

@@ -1,10 +1,12 @@
 """Config keys declared once, in their agents' modules: read from the source without importing them,
-and resolved through named layers whose errors name the field."""
+resolved through named layers whose errors name the field, and explained by `hiqc config --explain`."""
 
 import importlib
+import re
 
 import pytest
 
+from hiqc.cli import main
 from hiqc.config_keys import POSITIVE, SHARED_KEYS, Key, keys_of
 from hiqc.errors import HiqcError
 from hiqc.registry import METHODS, Declared, Layer, resolution, resolve
@@ -49,3 +51,18 @@ def test_layers_apply_in_order_and_their_errors_name_the_field():
         with pytest.raises(HiqcError) as err:
             resolve("hiql", ENV, *layers, reserved=reserved)
         assert str(err.value).startswith(message), str(err.value)
+
+
+def test_config_explain_gives_each_keys_value_source_and_meaning(capsys):
+    dataset_id = "cube-triple-play-v0"
+    code = main(["config", "--method", "qc", "--env", dataset_id, "--set", "lr=0.001", "--explain"])
+    lines = capsys.readouterr().out.splitlines()
+    # Columns are separated by two spaces or more; a meaning has single spaces only.
+    rows = {cells[0]: cells[1:] for cells in (re.split(r"\s{2,}", line) for line in lines)}
+    assert code == 0 and rows.pop("key") == ["value", "set by", "meaning"]
+    assert set(rows) == set(resolve("qc", dataset_id))
+    assert rows["lr"] == ["0.001", "override", "Adam's learning rate"]
+    assert rows["discount"][:2] == ["0.999", "method default"]
+    assert rows["q_agg"][:2] == ['"min"', "paper, cube"]
+    assert rows["env"][:2] == ['"cube-triple-play-v0"', "--env"]
+    assert rows["batch_size"] == ["1024", "default", "transitions per gradient step"]
