@@ -64,7 +64,7 @@ class Key:
     def __post_init__(self):
         is_number = isinstance(self.default, (int, float)) and not isinstance(self.default, bool)
         if is_number != isinstance(self.allowed, Range):
-            raise TypeError(f"config key {self.name!r}: a numeric key and only one declares a Range")
+            raise TypeError(f"config key {self.name!r}: every numeric key, and no other, declares a Range")
         if self.default is not None:
             self.check(self.default)
 
@@ -205,7 +205,8 @@ def declarations(module: str) -> tuple[Declaration, ...]:
     for node in tree.body:
         if isinstance(node, ast.Assign) and [getattr(target, "id", None) for target in node.targets] == ["KEYS"]:
             expression = compile(ast.Expression(node.value), path, "eval")
-            return eval(expression, {"__builtins__": {}, **DECLARATION_NAMES})  # noqa: S307 (the package's own source)
+            # The package's own source, as trusted as importing it; nothing but DECLARATION_NAMES is in scope.
+            return eval(expression, {"__builtins__": {}, **DECLARATION_NAMES})
     raise LookupError(f"{path} declares no KEYS")
 
 
