@@ -60,7 +60,12 @@ def run_method(method: str, args, arrays, run_dir: Path) -> dict:
     config = resolve(method, args.env, overrides)
     started = time.perf_counter()
     results = train_seeds(
-        config, args.seeds, [run_dir / f"{method}-s{seed}" for seed in args.seeds], arrays=arrays, progress=False
+        config,
+        args.seeds,
+        [run_dir / f"{method}-s{seed}" for seed in args.seeds],
+        arrays=arrays,
+        progress=False,
+        checkpoint_dir=run_dir / f"{method}-checkpoint",
     )
     seconds = time.perf_counter() - started
     per_task = {task: float(np.mean([r[task] for r in results])) for task in TASKS}

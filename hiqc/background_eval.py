@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 if TYPE_CHECKING:
     from hiqc.evaluate import Evaluator
-    from hiqc.train import SeedRun
+    from hiqc.runs import SeedRun
 
 
 class Evaluations:
@@ -32,8 +32,9 @@ class Evaluations:
         params = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, params))
         self.pending.append((run, step, self.executor.submit(self.evaluator.evaluate, params, step, seed=run.seed)))
 
-    def is_pending(self, run: SeedRun, step: int) -> bool:
-        return any(r is run and s == step for r, s, _ in self.pending)
+    def recorded_through(self, step: int) -> bool:
+        """Whether every evaluation asked for at `step` or before is recorded."""
+        return all(s > step for _, s, _ in self.pending)
 
     def collect(self, before: float = 0) -> None:
         """Record the finished evaluations, waiting first for every one of a step below `before`."""

@@ -35,9 +35,11 @@ def exists(directory: str | Path) -> bool:
     return (directory / CHECKPOINT_NAME).exists() and (directory / "checkpoint.json").exists()
 
 
+def read_meta(directory: str | Path) -> dict:
+    return json.loads((Path(directory) / "checkpoint.json").read_text())
+
+
 def restore(directory: str | Path, template):
     """(state, meta) from `directory`, with `template` giving the pytree structure."""
-    directory = Path(directory)
-    state = flax.serialization.from_bytes(template, (directory / CHECKPOINT_NAME).read_bytes())
-    meta = json.loads((directory / "checkpoint.json").read_text())
-    return jax.tree_util.tree_map(jax.numpy.asarray, state), meta
+    state = flax.serialization.from_bytes(template, (Path(directory) / CHECKPOINT_NAME).read_bytes())
+    return jax.tree_util.tree_map(jax.numpy.asarray, state), read_meta(directory)

@@ -1,10 +1,9 @@
-"""A seed's run (its directory, callbacks and train state) and a group of runs trained together."""
+"""A trial's seeds: each seed's run (its directory, callbacks and record) and the trial's one checkpoint."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
@@ -13,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiqc import checkpoint
-from hiqc.data.dataset import Dataset
+from hiqc.errors import fail
 from hiqc.metrics_log import MetricsLog
 
 if TYPE_CHECKING:
+    from hiqc.background_eval import Evaluations
     from hiqc.train import TrainState
 
 
@@ -35,38 +35,33 @@ def stack_states(states: list[TrainState]) -> TrainState:
     return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
 
 
-def seed_state(state: TrainState, index: int) -> TrainState:
-    """Seed `index` of a stacked state."""
+def seed_state(state: TrainState, index: int | np.ndarray) -> TrainState:
+    """Seed `index` of a stacked state (with an array of indices, those seeds, stacked)."""
     return jax.tree_util.tree_map(lambda leaf: leaf[index], state)
 
 
 @dataclasses.dataclass
 class SeedRun:
-    """One seed's run: its own directory (config, metrics log, checkpoint), callbacks and state."""
+    """One seed's run: its own directory (config, metrics log), callbacks, last evaluation and, once its
+    loss went non-finite, why. A diverged seed keeps its slot in the trial's state but is no longer
+    recorded, evaluated or told of checkpoints."""
 
     seed: int
     out_dir: Path
     callbacks: Callbacks
-    state: TrainState
-    step: int
     log: MetricsLog
-    last_eval: dict
-    # The restored checkpoint's step still needs its evaluation (it was running when the checkpoint was saved).
-    eval_owed: bool = False
+    diverged: str | None = None
+    last_eval: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
-    def open(cls, config: dict, seed: int, out_dir: str | Path, callbacks: Callbacks, fresh: TrainState) -> SeedRun:
-        """The run of `seed` in `out_dir`, resumed from its checkpoint when there is one, else from
-        `fresh` (the seed's initial state)."""
+    def open(
+        cls, config: dict, seed: int, out_dir: str | Path, callbacks: Callbacks, step: int, diverged: str | None
+    ) -> SeedRun:
+        """The run of `seed` in `out_dir`, its metrics log kept up to `step` (where the trial resumes)."""
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps({**config, "seed": seed}, indent=2, sort_keys=True))
-        state, meta = fresh, {}
-        if checkpoint.exists(out_dir / "checkpoint"):
-            state, meta = checkpoint.restore(out_dir / "checkpoint", state)
-        step = int(state.step)
-        log = MetricsLog(out_dir / "metrics.jsonl", step)
-        return cls(seed, out_dir, callbacks, state, step, log, {}, eval_owed=bool(meta.get("eval_pending")))
+        return cls(seed, out_dir, callbacks, MetricsLog(out_dir / "metrics.jsonl", step), diverged)
 
     def record_metrics(self, step: int, metrics: dict) -> None:
         self.log.write(step, "train", metrics)
@@ -77,61 +72,62 @@ class SeedRun:
         self.log.write(step, "eval", results)
         self.callbacks.on_eval(step, results)
 
-    def save_checkpoint(self, config: dict, step: int, state: TrainState, eval_pending: bool) -> None:
-        """`eval_pending`: this step's evaluation is still running, so a restart from this checkpoint
-        runs it again."""
-        meta = {
-            "step": step,
-            "method": config["method"],
-            "env": config["env"],
-            "seed": self.seed,
-            "eval_pending": eval_pending,
-        }
-        self.callbacks.on_checkpoint(step, checkpoint.save(self.out_dir / "checkpoint", state, meta))
+
+def saved_step(directory: str | Path) -> int | None:
+    """The step of the trial checkpoint in `directory`, None when there is none."""
+    return checkpoint.read_meta(directory)["step"] if checkpoint.exists(directory) else None
 
 
-class SeedGroup:
-    """Runs at one step, trained together: with several seeds their states are stacked on a leading
-    axis and advanced by one vmapped update; with one, its state is advanced as it is."""
+class TrialCheckpoint:
+    """The one checkpoint of a trial's seeds: their train state (stacked when there are several) at one
+    step and each seed's record (whether it diverged, and why), so a restart brings every seed back at the
+    same step. A checkpoint is written once every evaluation up to its step is recorded; while one still
+    runs in the background the checkpoint waits on the host and training goes on. So no checkpoint owes an
+    evaluation, and a newer checkpoint first waits for the evaluations of earlier steps."""
 
-    def __init__(self, runs: list[SeedRun]):
-        self.runs = list(runs)
-        self.step = self.runs[0].step
-        self.state = stack_states([run.state for run in self.runs]) if self.vmapped else self.runs[0].state
+    def __init__(self, directory: str | Path, config: dict, seeds: list[int], evaluations: Evaluations):
+        self.directory = Path(directory)
+        self.config = config
+        self.seeds = seeds
+        self.evaluations = evaluations
+        self.held: tuple[int, TrainState, list[dict], list[SeedRun]] | None = None
 
-    @property
-    def vmapped(self) -> bool:
-        return len(self.runs) > 1
+    def restore(self, fresh: Callable[[list[int]], TrainState]) -> tuple[TrainState, int, dict[int, str]]:
+        """(state, step, each diverged seed's reason) from the checkpoint, or `fresh(seeds)` at step 0. A
+        checkpoint of more seeds than asked for (the others' runs already finished) gives these seeds."""
+        if not checkpoint.exists(self.directory):
+            return fresh(self.seeds), 0, {}
+        meta = checkpoint.read_meta(self.directory)
+        if "seeds" not in meta:
+            fail(
+                f"{self.directory}: a checkpoint of one seed, written before a trial checkpointed its seeds "
+                "together; delete it to train from step 0"
+            )
+        saved = [record["seed"] for record in meta["seeds"]]
+        if not set(self.seeds) <= set(saved):
+            fail(f"{self.directory}: its checkpoint holds seeds {saved}, not all of seeds {self.seeds}")
+        state, _ = checkpoint.restore(self.directory, fresh(saved))
+        if saved != self.seeds:
+            indices = [saved.index(seed) for seed in self.seeds]
+            state = seed_state(state, indices[0] if len(indices) == 1 else np.asarray(indices))
+        diverged = {record["seed"]: record["diverged"] for record in meta["seeds"] if record["diverged"]}
+        return state, meta["step"], {seed: reason for seed, reason in diverged.items() if seed in self.seeds}
 
-    def advance(self, update: Callable, steps: int, data: Dataset) -> tuple[dict, float]:
-        """`steps` gradient steps by `update` (compiled for `steps` and `vmapped`); the train metrics
-        (per seed when vmapped) and the seconds the call took."""
-        started = time.perf_counter()
-        self.state, metrics = update(self.state, data)
-        metrics = jax.device_get(metrics)
-        seconds = time.perf_counter() - started
-        self.step += steps
-        return metrics, seconds
+    def save(self, step: int, state: TrainState, runs: list[SeedRun]) -> None:
+        """Checkpoint `state` at `step`, now or once the evaluations up to `step` are recorded."""
+        self.evaluations.collect(before=step)
+        self.write_if_evaluated()
+        records = [{"seed": run.seed, "diverged": run.diverged} for run in runs]
+        self.held = (step, jax.device_get(state), records, [run for run in runs if run.diverged is None])
+        self.write_if_evaluated()
 
-    def values_of(self, values: dict, index: int) -> dict[str, float]:
-        """The metrics of run `index` among the group's (per-seed) `values`."""
-        return {k: float(v[index] if self.vmapped else v) for k, v in values.items()}
-
-    def state_of(self, index: int) -> TrainState:
-        return seed_state(self.state, index) if self.vmapped else self.state
-
-    def drop(self, indices: list[int]) -> None:
-        """Remove runs `indices` (their state is left as it was)."""
-        if not indices:
+    def write_if_evaluated(self) -> None:
+        """Write the checkpoint waiting for its step's evaluations once they are recorded."""
+        if self.held is None or not self.evaluations.recorded_through(self.held[0]):
             return
-        kept = [index for index in range(len(self.runs)) if index not in indices]
-        if self.vmapped and kept:
-            state = jax.tree_util.tree_map(lambda leaf: leaf[np.asarray(kept)], self.state)
-            self.state = seed_state(state, 0) if len(kept) == 1 else state
-        self.runs = [self.runs[index] for index in kept]
-
-    def unstack(self) -> None:
-        """Hand each run its own state and the group's step."""
-        for index, run in enumerate(self.runs):
-            run.state = self.state_of(index)
-            run.step = self.step
+        step, state, records, training = self.held
+        self.held = None
+        meta = {"step": step, "method": self.config["method"], "env": self.config["env"], "seeds": records}
+        path = checkpoint.save(self.directory, state, meta)
+        for run in training:
+            run.callbacks.on_checkpoint(step, path)

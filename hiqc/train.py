@@ -1,19 +1,20 @@
-"""Training: the train state pytree, the jitted multi-step update, and the loop of one run.
+"""Training: the train state pytree, the jitted multi-step update, and the loop of a trial's seeds.
 
 `make_update` compiles `steps` gradient steps into one call: a `lax.scan` whose body samples a batch
 on the device, takes the gradient of the method's loss, applies Adam and moves the Polyak targets.
 Metrics are averaged on the device and fetched once per call.
 
-The loop (`train` for one seed, `train_seeds` for several seeds vmapped in one process) is the same for
-`hiqc train` and a sweep trial: a `SeedGroup` advances by `log_every` steps at a time, and after each
-interval `Training.after_interval` logs, evaluates and checkpoints. It reports through callbacks and
-knows nothing of Ray or MLflow.
+The loop (`train_seeds`; `train` is `train_seeds` of one seed) is the same for `hiqc train` and a sweep
+trial: the seeds' state advances by `log_every` steps at a time, then each seed's metrics are
+recorded, and the seeds are evaluated and checkpointed when their step is due. It reports through
+callbacks and knows nothing of Ray or MLflow.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -30,7 +31,7 @@ from hiqc.data import load_arrays
 from hiqc.data.dataset import Dataset, to_device
 from hiqc.data.sampler import sample_batch
 from hiqc.errors import fail
-from hiqc.runs import Callbacks, SeedGroup, SeedRun, stack_states
+from hiqc.runs import Callbacks, SeedRun, TrialCheckpoint, seed_state, stack_states
 from hiqc.schema import STEPS_PER_SECOND_METRIC, train_metric, val_metric
 
 
@@ -141,37 +142,45 @@ def make_validation_loss(agent: Agent, vmap_seeds: bool = False) -> Callable:
     return jax.jit(validation)
 
 
-def check_finite(step: int, metrics: dict) -> None:
+def non_finite(step: int, metrics: dict) -> str | None:
+    """Why `metrics` at `step` mean the loss diverged, or None."""
     bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
-    if bad:
-        raise TrainingDiverged(f"loss became non-finite at step {step} ({', '.join(bad)})")
+    return f"loss became non-finite at step {step} ({', '.join(bad)})" if bad else None
 
 
 class Training:
-    """What the runs of one config in one process share: the agent, the datasets in device memory, the
-    compiled updates, the evaluations, and which seeds diverged."""
+    """What the seeds of one config in one process share: the agent, the datasets in device memory, the
+    compiled updates (one per interval length) and the evaluations. With several seeds the state has a
+    leading seed axis and every update is vmapped; one seed's state is advanced as it is."""
 
     def __init__(
-        self, config: dict, agent: Agent, data: Dataset, val_data: Dataset, evaluations: Evaluations, progress: bool
+        self,
+        config: dict,
+        seeds: list[int],
+        agent: Agent,
+        data: Dataset,
+        val_data: Dataset,
+        evaluations: Evaluations,
+        progress: bool,
     ):
         self.config = config
+        self.vmapped = len(seeds) > 1
         self.agent = agent
         self.data = data
         self.val_data = val_data
         self.evaluations = evaluations
         self.progress = progress
-        self.updates: dict[tuple[int, bool], Callable] = {}
-        self.validations = {vmapped: make_validation_loss(agent, vmapped) for vmapped in (False, True)}
-        self.diverged: dict[int, TrainingDiverged] = {}
+        self.updates: dict[int, Callable] = {}
+        self.validation = make_validation_loss(agent, self.vmapped)
 
     @classmethod
     @contextlib.contextmanager
     def open(
         cls,
         config: dict,
+        seeds: list[int],
         arrays: tuple[dict, dict] | None,
         progress: bool,
-        eval_seed: int,
         eval_workers: int,
         eval_in_background: bool,
     ):
@@ -185,97 +194,55 @@ class Training:
         agent = make_agent(config, obs_dim, action_dim)
         data = to_device(train_arrays, agent.start_horizon, agent.narrow_goal_rows)
         val_data = to_device(val_arrays, agent.start_horizon, agent.narrow_goal_rows)
-        with Evaluator(
-            agent, config["env"], config["eval_episodes"], seed=eval_seed, workers=eval_workers
-        ) as evaluator:
+        with Evaluator(agent, config["env"], config["eval_episodes"], seed=seeds[0], workers=eval_workers) as evaluator:
             evaluations = Evaluations(evaluator, progress, eval_in_background)
             try:
-                yield cls(config, agent, data, val_data, evaluations, progress)
+                yield cls(config, seeds, agent, data, val_data, evaluations, progress)
                 evaluations.collect(before=math.inf)
             finally:
                 evaluations.close()
 
-    def open_run(self, seed: int, out_dir: str | Path, callbacks: Callbacks) -> SeedRun:
-        return SeedRun.open(self.config, seed, out_dir, callbacks, init_state(self.agent, seed))
+    def fresh_state(self, seeds: list[int]) -> TrainState:
+        return init_states(self.agent, seeds) if len(seeds) > 1 else init_state(self.agent, seeds[0])
 
-    def evaluate_at_start(self, run: SeedRun) -> None:
-        """The evaluation due before any training: at step 0 with `eval_at_start`, or the one a restored
-        checkpoint still owes."""
-        if (run.step == 0 and self.config["eval_at_start"]) or run.eval_owed:
-            self.evaluations.submit(run, run.step, run.state.params)
+    def advance(self, state: TrainState, steps: int) -> tuple[TrainState, dict, dict, float]:
+        """`steps` gradient steps: the new state, its train and validation metrics (per seed when
+        vmapped) and the steps per second."""
+        if steps not in self.updates:
+            self.updates[steps] = make_update(self.agent, steps, vmap_seeds=self.vmapped)
+        started = time.perf_counter()
+        state, train_metrics = self.updates[steps](state, self.data)
+        train_metrics = jax.device_get(train_metrics)
+        steps_per_second = steps / (time.perf_counter() - started)
+        return state, train_metrics, jax.device_get(self.validation(state, self.val_data)), steps_per_second
 
-    def checkpoint_stopped(self, runs: list[SeedRun]) -> None:
-        """Runs stopped by a callback checkpoint where they are (unless they just did), so that a
-        restart continues from there."""
-        every, total = self.config["checkpoint_every"], self.config["steps"]
-        for run in runs:
-            if run.step % every and run.step != total:
-                self.evaluations.collect(before=run.step)
-                run.save_checkpoint(self.config, run.step, run.state, self.evaluations.is_pending(run, run.step))
+    def of_seed(self, values, index: int):
+        """Seed `index`'s part of per-seed `values` (a state or metrics)."""
+        return seed_state(values, index) if self.vmapped else values
 
-    def update(self, steps: int, vmapped: bool) -> Callable:
-        if (steps, vmapped) not in self.updates:
-            self.updates[steps, vmapped] = make_update(self.agent, steps, vmap_seeds=vmapped)
-        return self.updates[steps, vmapped]
-
-    def train_group(self, group: SeedGroup, until: int, runs: list[SeedRun]) -> bool:
-        """Advance `group` to step `until`; True when a callback of any of `runs` asked to stop."""
-        stop = False
-        while group.step < until and not (stop := any(run.callbacks.should_stop() for run in runs)):
-            steps = min(self.config["log_every"], until - group.step)
-            vmapped = group.vmapped
-            train_metrics, seconds = group.advance(self.update(steps, vmapped), steps, self.data)
-            val_metrics = jax.device_get(self.validations[vmapped](group.state, self.val_data))
-            self.after_interval(group, train_metrics, val_metrics, steps / seconds)
-            if not group.runs:
-                return False
-        group.unstack()
-        return stop
-
-    def after_interval(self, group: SeedGroup, train_metrics: dict, val_metrics: dict, steps_per_second: float) -> None:
-        """Log each run's metrics (a run whose loss diverged leaves the group), then evaluate and
-        checkpoint the runs whose step is due."""
-        step, total = group.step, self.config["steps"]
-        diverged = []
-        for index, run in enumerate(group.runs):
-            metrics = {train_metric(k): v for k, v in group.values_of(train_metrics, index).items()}
-            metrics[STEPS_PER_SECOND_METRIC] = steps_per_second
-            try:
-                check_finite(step, metrics)
-            except TrainingDiverged as error:
-                self.diverged[run.seed] = error
-                diverged.append(index)
+    def record(self, runs: list[SeedRun], step: int, train_metrics: dict, val_metrics: dict, speed: float) -> None:
+        """Each training seed's metrics; a seed whose loss went non-finite is marked diverged instead."""
+        for index, run in enumerate(runs):
+            if run.diverged is not None:
                 continue
-            metrics.update({val_metric(k): v for k, v in group.values_of(val_metrics, index).items()})
-            run.record_metrics(step, metrics)
+            metrics = {train_metric(k): float(v) for k, v in self.of_seed(train_metrics, index).items()}
+            metrics[STEPS_PER_SECOND_METRIC] = speed
+            run.diverged = non_finite(step, metrics)
+            if run.diverged is None:
+                metrics.update({val_metric(k): float(v) for k, v in self.of_seed(val_metrics, index).items()})
+                run.record_metrics(step, metrics)
         if self.progress:
             losses = ", ".join(f"{v:.4f}" for v in np.atleast_1d(train_metrics["total_loss"]))
             print(
-                f"[train] step {step}/{total}: loss {losses} ({steps_per_second:.0f} steps/s"
-                + (f" for each of {len(group.runs)} seeds)" if group.vmapped else ")"),
+                f"[train] step {step}/{self.config['steps']}: loss {losses} ({speed:.0f} steps/s"
+                + (f" for each of {len(runs)} seeds)" if self.vmapped else ")"),
                 flush=True,
             )
-        group.drop(diverged)
-        if not group.runs:
-            return
-        self.evaluations.collect()
-        for index, run in enumerate(group.runs):
-            state = group.state_of(index)
-            if step % self.config["eval_every"] == 0 or step == total:
-                self.evaluations.submit(run, step, state.params)
-            if step % self.config["checkpoint_every"] == 0 or step == total:
-                self.evaluations.collect(before=step)
-                run.save_checkpoint(self.config, step, state, eval_pending=self.evaluations.is_pending(run, step))
 
-
-def raise_if_diverged(diverged: dict[int, TrainingDiverged], seeds: list[int]) -> None:
-    if diverged:
-        message = (
-            str(diverged[seeds[0]])
-            if len(seeds) == 1
-            else "; ".join(f"seed {seed}: {error}" for seed, error in sorted(diverged.items()))
-        )
-        raise TrainingDiverged(message, by_seed=diverged)
+    def evaluate(self, runs: list[SeedRun], step: int, state: TrainState) -> None:
+        for index, run in enumerate(runs):
+            if run.diverged is None:
+                self.evaluations.submit(run, step, self.of_seed(state, index).params)
 
 
 def train(
@@ -294,14 +261,18 @@ def train(
     (train, val) host arrays when the caller already loaded them; `eval_workers` and
     `eval_in_background` as in `train_seeds`.
     """
-    seed = config["seed"]
-    with Training.open(config, arrays, progress, seed, eval_workers, eval_in_background) as training:
-        run = training.open_run(seed, out_dir, callbacks or Callbacks())
-        training.evaluate_at_start(run)
-        if training.train_group(SeedGroup([run]), config["steps"], [run]) and seed not in training.diverged:
-            training.checkpoint_stopped([run])
-    raise_if_diverged(training.diverged, [seed])
-    return run.last_eval
+    (results,) = train_seeds(
+        config,
+        [config["seed"]],
+        [out_dir],
+        [callbacks or Callbacks()],
+        progress,
+        arrays,
+        checkpoint_dir=Path(out_dir) / "checkpoint",
+        eval_workers=eval_workers,
+        eval_in_background=eval_in_background,
+    )
+    return results
 
 
 def train_seeds(
@@ -312,27 +283,26 @@ def train_seeds(
     progress: bool = True,
     arrays: tuple[dict, dict] | None = None,
     *,
+    checkpoint_dir: str | Path,
     eval_workers: int = 0,
     eval_in_background: bool = False,
 ) -> list[dict]:
     """Train `config` once per seed in one process: the seeds' train states are stacked on a leading
     axis and advanced by one vmapped update, with the dataset in device memory once.
 
-    Seed `seeds[i]` is its own run: `out_dirs[i]` holds its config (with that seed), metrics log and
-    checkpoint; it is evaluated with its own seed and reports through `callbacks[i]`, just as `train`
-    would run it alone (the numbers agree up to float rounding). A restart resumes every seed from its
-    own checkpoint; seeds restored behind the others (a crash between two checkpoint writes) first
-    train on their own up to the others' step. Any seed's `should_stop` stops all of them, each saving
-    a checkpoint where it stopped. A seed whose
-    loss becomes non-finite leaves the group while the others go on; at the end TrainingDiverged names
-    it. Returns each seed's last evaluation.
+    Seed `seeds[i]` is its own run: `out_dirs[i]` holds its config (with that seed) and metrics log; it
+    is evaluated with its own seed and reports through `callbacks[i]`, just as `train` would run it
+    alone (the numbers agree up to float rounding). The seeds share one checkpoint, in
+    `checkpoint_dir` (`hiqc.runs.TrialCheckpoint`): a restart resumes them all at its step. Any seed's
+    `should_stop` stops all of them, checkpointed where they stopped. A seed whose loss becomes
+    non-finite is no longer recorded while the others go on; at the end TrainingDiverged names it.
+    Returns each seed's last evaluation.
 
     Evaluation: `eval_workers` > 0 steps the envs in that many worker processes (see `Evaluator`).
     `eval_in_background` evaluates in a thread while training continues, which pays off when the
     training runs on an accelerator and the envs on CPU cores it does not need. Results are the same
     either way (evaluation is seeded); they are recorded (log, `on_eval`) in step order as they
-    finish, before any later checkpoint, and an evaluation still running at its own step's checkpoint
-    is run again from that checkpoint after a restart.
+    finish, and a checkpoint is written only once its step's evaluations are recorded.
     """
     seeds = list(seeds)
     callbacks = list(callbacks) if callbacks is not None else [Callbacks() for _ in seeds]
@@ -342,16 +312,43 @@ def train_seeds(
             f"{len(out_dirs)} out_dirs and {len(callbacks)} callbacks"
         )
     total = config["steps"]
-    with Training.open(config, arrays, progress, seeds[0], eval_workers, eval_in_background) as training:
-        runs = [training.open_run(seed, out_dir, calls) for seed, out_dir, calls in zip(seeds, out_dirs, callbacks)]
-        for run in runs:
-            training.evaluate_at_start(run)
-        while active := [run for run in runs if run.seed not in training.diverged and run.step < total]:
-            # Runs restored behind the others train without them up to the next run's step, then with it.
-            behind = min(run.step for run in active)
-            until = min([run.step for run in active if run.step > behind] + [total])
-            if training.train_group(SeedGroup([run for run in active if run.step == behind]), until, runs):
-                training.checkpoint_stopped([run for run in runs if run.seed not in training.diverged])
+
+    def due(every: str) -> bool:
+        return step % config[every] == 0 or step == total
+
+    with Training.open(config, seeds, arrays, progress, eval_workers, eval_in_background) as training:
+        checkpoint = TrialCheckpoint(checkpoint_dir, config, seeds, training.evaluations)
+        state, step, diverged = checkpoint.restore(training.fresh_state)
+        runs = [
+            SeedRun.open(config, seed, out_dir, calls, step, diverged.get(seed))
+            for seed, out_dir, calls in zip(seeds, out_dirs, callbacks)
+        ]
+        if step == 0 and config["eval_at_start"]:
+            training.evaluate(runs, step, state)
+        stopped = False
+        while step < total and any(run.diverged is None for run in runs):
+            if stopped := any(run.callbacks.should_stop() for run in runs):
                 break
-    raise_if_diverged(training.diverged, seeds)
+            steps = min(config["log_every"], total - step)
+            state, train_metrics, val_metrics, speed = training.advance(state, steps)
+            step += steps
+            training.record(runs, step, train_metrics, val_metrics, speed)
+            training.evaluations.collect()
+            checkpoint.write_if_evaluated()
+            if due("eval_every"):
+                training.evaluate(runs, step, state)
+            if due("checkpoint_every"):
+                checkpoint.save(step, state, runs)
+        if stopped and not due("checkpoint_every"):
+            checkpoint.save(step, state, runs)  # a restart continues from where the seeds stopped
+        training.evaluations.collect(before=math.inf)
+        checkpoint.write_if_evaluated()
+    diverged = {run.seed: TrainingDiverged(run.diverged) for run in runs if run.diverged is not None}
+    if diverged:
+        message = (
+            str(diverged[seeds[0]])
+            if len(seeds) == 1
+            else "; ".join(f"seed {seed}: {error}" for seed, error in sorted(diverged.items()))
+        )
+        raise TrainingDiverged(message, by_seed=diverged)
     return [run.last_eval for run in runs]

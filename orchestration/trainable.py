@@ -3,10 +3,11 @@ one `hiqc.train.train_seeds` call, each run tracked in its own MLflow run.
 
 Each trial runs in a fresh worker process (the Tuner does not reuse actors), so the JAX memory fraction
 set here applies before JAX initializes its backend. Every run trains in its own run directory,
-`<run key>/` in the trial's scratch directory, and a Tune checkpoint is that whole scratch directory:
-a retried or resumed trial gets its last one copied back, and every run resumes from its own
-checkpoint. A run whose loss goes NaN ends as FAILED (diverged) while the others train on, and
-the trial returns normally: retrying it would diverge again. A trial that asks for a GPU
+`<run key>/` in the trial's scratch directory, beside the trial's one checkpoint of all its runs
+(`checkpoint/`), and a Tune checkpoint is that whole scratch directory: a retried or resumed trial gets
+its last one copied back, and its runs resume from that checkpoint, all at one step. A run whose loss
+goes NaN ends as FAILED (diverged) while the others train on, and the trial returns normally: retrying
+it would diverge again. A trial that asks for a GPU
 (`resources.gpu > 0`) where JAX sees none fails its runs at once with the reason and errors without a
 retry (on its node a retry would fail the same way). Any other error ends all its runs as FAILED and is
 re-raised, and Tune retries the trial up to the spec's `max_failures`.
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import os
 import shutil
@@ -45,6 +45,8 @@ NOT_RETRIED_METRIC = "not_retried"
 GPU_MEMORY_VARIABLE = "XLA_PYTHON_CLIENT_MEM_FRACTION"
 # The one key of a Tune trial's config (its search space): the trial key.
 TRIAL_KEY = "trial_key"
+# The trial's checkpoint of all its runs, in its scratch directory beside the runs' directories.
+TRIAL_CHECKPOINT = "checkpoint"
 # In the result a preempted trial reports once its checkpoint is, before it exits (orchestration.events).
 PREEMPTED_METRIC = "preempted"
 # The exit status of a trial process still training `preemption_grace_s` after its preemption notice.
@@ -144,21 +146,20 @@ def limit_gpu_memory(gpu_fraction: float) -> None:
 
 
 def restore_tune_checkpoint(directory: Path, runs: list[RunSpec]) -> None:
-    """Copy the trial's last Tune checkpoint (if any) to its scratch `directory`, where each run's
-    directory holds the checkpoint `hiqc.train.train_seeds` resumes it from."""
+    """Copy the trial's last Tune checkpoint (if any) to its scratch `directory`, which holds the trial
+    checkpoint (`TRIAL_CHECKPOINT`) that `hiqc.train.train_seeds` resumes every run from."""
     from ray import tune
+
+    from hiqc.runs import saved_step
 
     checkpoint = tune.get_checkpoint()
     if checkpoint is None:
         return
     with checkpoint.as_directory() as saved:
         shutil.copytree(saved, directory)
-    for run in runs:
-        # checkpoint.json is the meta that hiqc.train saves beside the state; a run that diverged
-        # before its first checkpoint has none.
-        meta = directory / run.key / "checkpoint" / "checkpoint.json"
-        if meta.is_file():
-            step = json.loads(meta.read_text())["step"]
+    step = saved_step(directory / TRIAL_CHECKPOINT)
+    if step is not None:
+        for run in runs:
             print(f"run {run.name} ({run.key}): resuming from its checkpoint at step {step}", flush=True)
 
 
@@ -182,7 +183,7 @@ class CheckpointReports:
         self.dropped = 0  # reports dropped since the last one made
 
     def saved(self, metrics: dict) -> None:
-        """Every run that trained to a step has saved its checkpoint of that step."""
+        """The trial checkpoint of a step is saved, and every run that trained to that step told of it."""
         self.waiting = (metrics, self.writer.mark())
         self.poll()
 
@@ -218,9 +219,9 @@ def report_checkpoint(directory: Path, metrics: dict) -> None:
 
 
 def run_callbacks(run: TrackedRun, runs: list[TrackedRun], reports: CheckpointReports):
-    """The callbacks of one run: its metrics to its own MLflow run; the trial's Tune checkpoint (every
-    run's) once per checkpoint step, when the last of the runs that trained to that step has saved its own
-    (a diverged run trains no further; a run restored behind the others catches up alone first)."""
+    """The callbacks of one run: its metrics to its own MLflow run; the trial's Tune checkpoint once per
+    checkpoint step, when the trial checkpoint has told the last of the runs that trained to that step (a
+    diverged run trains no further)."""
     from ray import tune
 
     from hiqc.train import Callbacks
@@ -243,7 +244,8 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], reports: CheckpointRe
     def on_checkpoint(step: int, path: Path) -> None:
         run.saved_at = step
         reports.files_changing()
-        at_step = [other for other in runs if other.trained_to == step]
+        # Runs may have trained past the step: the checkpoint waits for its step's background evaluation.
+        at_step = [other for other in runs if other.trained_to >= step]
         if all(other.saved_at == step for other in at_step):
             reports.saved(tune_metrics(step, at_step))
 
@@ -337,6 +339,7 @@ def train_trial(trial: Trial, runtime: TrialRuntime, client, writer: MetricWrite
             [directory / run.spec.key for run in runs],
             [run_callbacks(run, runs, reports) for run in runs],
             progress=False,
+            checkpoint_dir=directory / TRIAL_CHECKPOINT,
             eval_workers=runtime.eval_workers,
             eval_in_background=runtime.eval_in_background,
         )

@@ -5,6 +5,7 @@ yields the batches the device sampler yields."""
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -119,7 +120,12 @@ def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arr
     config = small_config(steps=80)
     seeds = [0, 1]
     results = train_seeds(
-        config, seeds, [tmp_path / f"group{s}" for s in seeds], progress=False, arrays=pointmaze_arrays
+        config,
+        seeds,
+        [tmp_path / f"group{s}" for s in seeds],
+        progress=False,
+        arrays=pointmaze_arrays,
+        checkpoint_dir=tmp_path / "group",
     )
     for seed, result in zip(seeds, results):
         alone = train({**config, "seed": seed}, tmp_path / f"alone{seed}", progress=False, arrays=pointmaze_arrays)
@@ -135,12 +141,22 @@ def test_train_seeds_runs_each_seed_as_train_would_alone(tmp_path, pointmaze_arr
             )
         assert sorted(history(tmp_path / f"group{seed}", "eval")) == [40, 80]
         assert json.loads((tmp_path / f"group{seed}" / "config.json").read_text())["seed"] == seed
-        assert (tmp_path / f"group{seed}" / "checkpoint" / "checkpoint.msgpack").exists()
+    assert (tmp_path / "group" / "checkpoint.msgpack").exists()
+    assert json.loads((tmp_path / "group" / "checkpoint.json").read_text())["seeds"] == [
+        {"seed": seed, "diverged": None} for seed in seeds
+    ]
 
 
-def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, pointmaze_arrays):
+def test_train_seeds_resumes_every_seed_at_the_step_they_stopped_at(tmp_path, pointmaze_arrays):
     config = small_config(steps=80)
-    straight = train_seeds(config, [0, 1], [tmp_path / "s0", tmp_path / "s1"], progress=False, arrays=pointmaze_arrays)
+    straight = train_seeds(
+        config,
+        [0, 1],
+        [tmp_path / "s0", tmp_path / "s1"],
+        progress=False,
+        arrays=pointmaze_arrays,
+        checkpoint_dir=tmp_path / "s",
+    )
 
     def stop_after(calls):
         count = {"n": 0}
@@ -150,10 +166,13 @@ def test_train_seeds_resumes_every_seed_even_when_one_checkpoint_lags(tmp_path, 
 
         return Callbacks(on_metrics=on_metrics, should_stop=lambda: count["n"] >= calls)
 
-    # Seed 0 stops at step 40 and seed 1 at step 20, as if a crash came between their checkpoints.
-    train({**config, "seed": 0}, tmp_path / "r0", stop_after(2), progress=False, arrays=pointmaze_arrays)
-    train({**config, "seed": 1}, tmp_path / "r1", stop_after(1), progress=False, arrays=pointmaze_arrays)
-    resumed = train_seeds(config, [0, 1], [tmp_path / "r0", tmp_path / "r1"], progress=False, arrays=pointmaze_arrays)
+    # Seed 1 asks to stop after step 20: both seeds stop there, in one checkpoint.
+    dirs = [tmp_path / "r0", tmp_path / "r1"]
+    train_seeds(
+        config, [0, 1], dirs, [Callbacks(), stop_after(1)], False, pointmaze_arrays, checkpoint_dir=tmp_path / "r"
+    )
+    assert [max(history(path)) for path in dirs] == [20, 20]
+    resumed = train_seeds(config, [0, 1], dirs, progress=False, arrays=pointmaze_arrays, checkpoint_dir=tmp_path / "r")
     assert resumed == straight
     for seed in (0, 1):
         a, b = history(tmp_path / f"s{seed}"), history(tmp_path / f"r{seed}")
@@ -168,7 +187,14 @@ def test_a_diverged_seed_is_named(tmp_path, pointmaze_arrays):
 
     config = small_config(lr=1e30, steps=40, eval_every=40)
     with pytest.raises(TrainingDiverged, match="seed 0: loss became non-finite") as raised:
-        train_seeds(config, [0, 1], [tmp_path / "a", tmp_path / "b"], progress=False, arrays=pointmaze_arrays)
+        train_seeds(
+            config,
+            [0, 1],
+            [tmp_path / "a", tmp_path / "b"],
+            progress=False,
+            arrays=pointmaze_arrays,
+            checkpoint_dir=tmp_path / "checkpoint",
+        )
     assert sorted(raised.value.by_seed) == [0, 1]
     assert str(raised.value.by_seed[1]).startswith("loss became non-finite")
 
@@ -294,29 +320,39 @@ def test_background_evaluation_records_the_same_results_in_order(tmp_path, point
     assert history(tmp_path / "bg").keys() == history(tmp_path / "fg").keys()
 
 
-def test_an_evaluation_running_at_its_checkpoint_is_run_again_after_a_restart(tmp_path, pointmaze_arrays):
-    from hiqc import checkpoint
-
+def test_a_checkpoint_waits_for_its_steps_background_evaluation(tmp_path, pointmaze_arrays, monkeypatch):
     config = small_config(steps=80)
     train(config, tmp_path / "straight", progress=False, arrays=pointmaze_arrays)
-    calls = {"n": 0}
+    # Each evaluation takes a while, as on a real benchmark, so it is still running at its checkpoint.
+    evaluate = Evaluator.evaluate
 
-    def count(step, metrics):
-        calls["n"] += 1
+    def slow_evaluate(self, *args, **kwargs):
+        time.sleep(1.0)
+        return evaluate(self, *args, **kwargs)
 
-    # Stop at step 40 (an eval and checkpoint step), then mark that evaluation as unfinished, as when the
-    # process died while it ran in the background.
-    train(
-        config,
-        tmp_path / "resumed",
-        Callbacks(on_metrics=count, should_stop=lambda: calls["n"] >= 2),
-        progress=False,
-        arrays=pointmaze_arrays,
+    monkeypatch.setattr(Evaluator, "evaluate", slow_evaluate)
+    events = []
+    callbacks = Callbacks(
+        on_metrics=lambda step, metrics: events.append(("metrics", step)),
+        on_eval=lambda step, results: events.append(("eval", step)),
+        on_checkpoint=lambda step, path: events.append(("checkpoint", step)),
+        should_stop=lambda: ("metrics", 60) in events,
     )
-    ckpt = tmp_path / "resumed" / "checkpoint"
-    state, meta = checkpoint.restore(ckpt, init_state(make_agent(config, 2, 2), 0))
-    checkpoint.save(ckpt, state, {**meta, "eval_pending": True})
-    lines = (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()
-    (tmp_path / "resumed" / "metrics.jsonl").write_text("".join(line + "\n" for line in lines if '"eval"' not in line))
-    train(config, tmp_path / "resumed", progress=False, arrays=pointmaze_arrays)
+    train(config, tmp_path / "resumed", callbacks, False, pointmaze_arrays, eval_in_background=True)
+    # Step 40's checkpoint waits for its evaluation while training goes on; the one at 60 waits for it.
+    assert events == [
+        ("metrics", 20),
+        ("checkpoint", 20),
+        ("metrics", 40),
+        ("metrics", 60),
+        ("eval", 40),
+        ("checkpoint", 40),
+        ("checkpoint", 60),
+    ]
+    train(config, tmp_path / "resumed", progress=False, arrays=pointmaze_arrays, eval_in_background=True)
     assert history(tmp_path / "resumed", "eval") == history(tmp_path / "straight", "eval")
+    losses = {
+        run: {step: line[train_metric("total_loss")] for step, line in history(tmp_path / run).items()}
+        for run in ("resumed", "straight")
+    }
+    assert losses["resumed"] == losses["straight"]  # bit-identical continuation

@@ -1,5 +1,5 @@
-"""Sweeps with `seeds_per_trial` > 1: a Tune trial trains a group of seeds with `train_seeds`, and every
-seed keeps its own MLflow run, metrics and checkpoint.
+"""Sweeps with `seeds_per_trial` > 1: a Tune trial trains a group of seeds with `train_seeds`, every
+seed keeps its own MLflow run and metrics, and one checkpoint holds them all.
 
 The trial's bookkeeping in one process (scripted training standing in for `train_seeds`): a crash and
 its retry from the Tune checkpoint, and a seed that diverges alone. Real two-seed trials whose
@@ -40,10 +40,11 @@ TASKS = tuple(map(task_result, TASK_IDS))
 
 
 class ScriptedTraining:
-    """Stands in for `hiqc.train.train_seeds`, calling back as it does: at each of `steps` past the seeds'
-    checkpoint, the metrics of every seed still training, then each one's evaluation and checkpoint.
-    A seed in `diverges` goes non-finite at that step (no metrics, no checkpoint, trains no further);
-    `crash_after` raises after that step's checkpoints, as a lost worker would end the attempt."""
+    """Stands in for `hiqc.train.train_seeds`, calling back as it does: at each of `steps` past the trial
+    checkpoint's, the metrics of every seed still training, then each one's evaluation, then the trial
+    checkpoint (every seed's record) and each training seed's `on_checkpoint`. A seed in `diverges` goes
+    non-finite at that step (no metrics, recorded as diverged, trains no further); `crash_after` raises
+    after that step's checkpoint, as a lost worker would end the attempt."""
 
     def __init__(self, steps: tuple[int, ...], diverges: dict[int, int], crash_after: int | None = None):
         self.steps = steps
@@ -52,12 +53,15 @@ class ScriptedTraining:
         self.resumed_from: list[int] = []
         self.evaluation: tuple[int, bool] | None = None
 
-    def __call__(self, config, seeds, out_dirs, callbacks, progress, *, eval_workers, eval_in_background):
+    def __call__(
+        self, config, seeds, out_dirs, callbacks, progress, *, checkpoint_dir, eval_workers, eval_in_background
+    ):
+        from hiqc import checkpoint
+        from hiqc.runs import saved_step
         from hiqc.train import TrainingDiverged
 
         self.evaluation = (eval_workers, eval_in_background)
-        metas = [Path(out_dir) / "checkpoint" / "checkpoint.json" for out_dir in out_dirs]
-        self.resumed_from = [json.loads(meta.read_text())["step"] if meta.is_file() else 0 for meta in metas]
+        self.resumed_from = [saved_step(checkpoint_dir) or 0 for _ in seeds]
         diverged = {}
         for step in self.steps:
             if step <= min(self.resumed_from):
@@ -72,11 +76,13 @@ class ScriptedTraining:
                     callbacks[index].on_metrics(
                         step, {train_metric("total_loss"): 1.0 / step, STEPS_PER_SECOND_METRIC: 100.0}
                     )
-            for index in (index for index in training if seeds[index] not in diverged):
+            still = [index for index in training if seeds[index] not in diverged]
+            for index in still:
                 callbacks[index].on_eval(step, {**{task: 0.5 for task in TASKS}, OVERALL_RESULT: 0.5})
-                metas[index].parent.mkdir(parents=True, exist_ok=True)
-                metas[index].write_text(json.dumps({"step": step}))
-                callbacks[index].on_checkpoint(step, metas[index].parent / "checkpoint.msgpack")
+            records = [{"seed": seed, "diverged": str(diverged[seed]) if seed in diverged else None} for seed in seeds]
+            path = checkpoint.save(checkpoint_dir, {"step": step}, {"step": step, "seeds": records})
+            for index in still:
+                callbacks[index].on_checkpoint(step, path)
             if step == self.crash_after:
                 raise RuntimeError("the worker was lost")
         if diverged:
@@ -89,11 +95,12 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
 
     import hiqc.train
     from orchestration.tracking import client_for, experiment_id_for
-    from orchestration.trainable import TRIAL_KEY, TrialRuntime, run_trial
+    from orchestration.trainable import TRIAL_CHECKPOINT, TRIAL_KEY, TrialRuntime, run_trial
 
     spec_path = write_spec(tmp_path, "grouped", environments=[POINTMAZE], seeds=[0, 1], seeds_per_trial=2)
     sweep = load_spec(spec_path)
     (trial,) = sweep.trials
+    key_of_seed = {run_spec.seed: run_spec.key for run_spec in trial.runs}
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     runtime = TrialRuntime(
         trials={trial.key: trial},
@@ -116,10 +123,11 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
         shutil.copytree(checkpoint.path, kept)
         reports.append((metrics, kept))
         by_key = {run.data.tags[RUN_KEY_TAG]: run.info.run_id for run in runs_of(store, sweep.experiment)}
-        for meta in kept.rglob("checkpoint.json"):
-            saved_at, key = json.loads(meta.read_text())["step"], meta.parent.parent.name
-            if saved_at not in steps(store, by_key[key], train_metric("total_loss")):
-                ahead.append((metrics["step"], key, saved_at))
+        meta = json.loads((kept / TRIAL_CHECKPOINT / "checkpoint.json").read_text())
+        for record in meta["seeds"]:
+            key = key_of_seed[record["seed"]]
+            if record["diverged"] is None and meta["step"] not in steps(store, by_key[key], train_metric("total_loss")):
+                ahead.append((metrics["step"], key, meta["step"]))
 
     def last_checkpoint():
         return ray.tune.Checkpoint.from_directory(str(reports[-1][1])) if reports else None
@@ -133,12 +141,12 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
         run_trial({TRIAL_KEY: trial.key}, runtime)
     # Checkpoints are reported once their metrics are stored, a newer one in place of one still waiting (the
     # scripted steps come faster than the store writes), the last one when the trial errors: each report
-    # holds both seeds' checkpoints.
+    # holds both seeds' checkpoint.
     reported = [metrics["step"] for metrics, _ in reports]
     assert reported[-1] == 1000 and reported == sorted(set(reported)) and set(reported) <= {500, 1000}
     for _, kept in reports:
-        saved = sorted(path.parent.parent.name for path in kept.rglob("checkpoint.json"))
-        assert saved == sorted(run_spec.key for run_spec in trial.runs)
+        saved = json.loads((kept / TRIAL_CHECKPOINT / "checkpoint.json").read_text())["seeds"]
+        assert sorted(key_of_seed[record["seed"]] for record in saved) == sorted(key_of_seed.values())
     runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store, sweep.experiment)}
     assert len(runs) == 2 and {run.info.status for run in runs.values()} == {"FAILED"}
     assert all(run.data.tags[FAILURE_TAG] == "errored: RuntimeError: the worker was lost" for run in runs.values())

@@ -3,13 +3,15 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import small_config
 
+from hiqc import checkpoint
 from hiqc.data.dataset import to_device
 from hiqc.schema import train_metric
-from hiqc.train import Callbacks, TrainingDiverged, init_state, make_agent, make_update, train
+from hiqc.train import Callbacks, TrainingDiverged, init_state, init_states, make_agent, make_update, train, train_seeds
 
 
 def loss_history(run_dir):
@@ -63,3 +65,42 @@ def test_diverging_loss_stops_with_a_reason(tmp_path, pointmaze_arrays):
     config = small_config("gcbc", lr=1e30, steps=200)
     with pytest.raises(TrainingDiverged, match="non-finite at step"):
         train(config, tmp_path, progress=False, arrays=pointmaze_arrays)
+
+
+def test_a_seed_diverged_alone_is_masked_and_stays_diverged_after_a_restart(tmp_path, pointmaze_arrays):
+    config = small_config(steps=80)
+    seeds = [0, 1]
+
+    def run(name, callbacks=None):
+        dirs = [tmp_path / f"{name}{seed}" for seed in seeds]
+        return train_seeds(
+            config, seeds, dirs, callbacks, False, pointmaze_arrays, checkpoint_dir=tmp_path / f"{name}-checkpoint"
+        )
+
+    run("straight")
+    recorded = []
+    stop_after_one_interval = Callbacks(
+        on_metrics=lambda step, metrics: recorded.append(step), should_stop=lambda: bool(recorded)
+    )
+    run("poisoned", [stop_after_one_interval, Callbacks()])
+    # Seed 1's parameters go NaN in the trial checkpoint of step 20, as if its loss had blown up there.
+    saved = tmp_path / "poisoned-checkpoint"
+    state, meta = checkpoint.restore(saved, init_states(make_agent(config, 2, 2), seeds))
+    assert meta["step"] == 20 and state.step.tolist() == [20, 20]
+    poisoned = jax.tree_util.tree_map(lambda leaf: leaf.at[1].set(jnp.nan), state.params)
+    checkpoint.save(saved, state.replace(params=poisoned), meta)
+
+    with pytest.raises(TrainingDiverged, match=r"^seed 1: loss became non-finite at step 40") as raised:
+        run("poisoned")
+    assert sorted(raised.value.by_seed) == [1]
+    # Seed 0 trains on beside it, its losses those of the uninterrupted pair; seed 1 is recorded no further.
+    assert loss_history(tmp_path / "poisoned0") == loss_history(tmp_path / "straight0")
+    assert sorted(loss_history(tmp_path / "poisoned1")) == [20]
+    meta = checkpoint.read_meta(saved)
+    assert meta["step"] == 80
+    assert meta["seeds"] == [{"seed": 0, "diverged": None}, {"seed": 1, "diverged": str(raised.value.by_seed[1])}]
+
+    # A restart from that checkpoint reports seed 1 with the same reason, without training it again.
+    with pytest.raises(TrainingDiverged) as again:
+        run("poisoned")
+    assert str(again.value) == str(raised.value)
