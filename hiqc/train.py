@@ -343,12 +343,12 @@ def train_seeds(
             checkpoint.save(step, state, runs)  # a restart continues from where the seeds stopped
         training.evaluations.collect(before=math.inf)
         checkpoint.write_if_evaluated()
-    diverged = {run.seed: TrainingDiverged(run.diverged) for run in runs if run.diverged is not None}
-    if diverged:
+    errors = {run.seed: TrainingDiverged(run.diverged) for run in runs if run.diverged is not None}
+    if errors:
         message = (
-            str(diverged[seeds[0]])
+            str(errors[seeds[0]])
             if len(seeds) == 1
-            else "; ".join(f"seed {seed}: {error}" for seed, error in sorted(diverged.items()))
+            else "; ".join(f"seed {seed}: {error}" for seed, error in sorted(errors.items()))
         )
-        raise TrainingDiverged(message, by_seed=diverged)
+        raise TrainingDiverged(message, by_seed=errors)
     return [run.last_eval for run in runs]

@@ -104,3 +104,35 @@ def test_a_seed_diverged_alone_is_masked_and_stays_diverged_after_a_restart(tmp_
     with pytest.raises(TrainingDiverged) as again:
         run("poisoned")
     assert str(again.value) == str(raised.value)
+
+
+def test_a_seed_whose_partner_finished_resumes_alone_from_the_trial_checkpoint(tmp_path, pointmaze_arrays):
+    config = small_config(steps=40)
+    train_seeds(
+        config,
+        [0, 1],
+        [tmp_path / "s0", tmp_path / "s1"],
+        progress=False,
+        arrays=pointmaze_arrays,
+        checkpoint_dir=tmp_path / "straight",
+    )
+    recorded = []
+    stop_after_one_interval = Callbacks(
+        on_metrics=lambda step, metrics: recorded.append(step), should_stop=lambda: bool(recorded)
+    )
+    dirs = [tmp_path / "r0", tmp_path / "r1"]
+    train_seeds(
+        config,
+        [0, 1],
+        dirs,
+        [stop_after_one_interval, Callbacks()],
+        False,
+        pointmaze_arrays,
+        checkpoint_dir=tmp_path / "pair",
+    )
+    # A retry of the trial whose seed 0 already finished trains seed 1 alone, from the pair's step 20.
+    train_seeds(config, [1], dirs[1:], progress=False, arrays=pointmaze_arrays, checkpoint_dir=tmp_path / "pair")
+    alone, together = loss_history(dirs[1]), loss_history(tmp_path / "s1")
+    assert sorted(alone) == sorted(together) == [20, 40]
+    np.testing.assert_allclose([alone[s] for s in (20, 40)], [together[s] for s in (20, 40)], rtol=1e-4)
+    assert checkpoint.read_meta(tmp_path / "pair")["seeds"] == [{"seed": 1, "diverged": None}]
