@@ -1,6 +1,7 @@
 """The training loop: fused multi-step updates, exact resume from a checkpoint, metrics bookkeeping."""
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -136,3 +137,19 @@ def test_a_seed_whose_partner_finished_resumes_alone_from_the_trial_checkpoint(t
     assert sorted(alone) == sorted(together) == [20, 40]
     np.testing.assert_allclose([alone[s] for s in (20, 40)], [together[s] for s in (20, 40)], rtol=1e-4)
     assert checkpoint.read_meta(tmp_path / "pair")["seeds"] == [{"seed": 1, "diverged": None}]
+
+
+@pytest.mark.parametrize(
+    "meta, error",
+    [
+        ({"step": 20, "seed": 0, "eval_pending": False}, "a checkpoint of one seed, written before"),
+        ({"step": 20, "seeds": [{"seed": 3, "diverged": None}]}, r"holds seeds \[3\], not all of seeds \[0, 1\]"),
+    ],
+)
+def test_a_checkpoint_the_trial_cannot_resume_from_is_refused_in_one_line(tmp_path, meta, error):
+    from hiqc.errors import HiqcError
+    from hiqc.runs import TrialCheckpoint
+
+    checkpoint.save(tmp_path, {"leaf": np.zeros(2)}, meta)
+    with pytest.raises(HiqcError, match=f"^{re.escape(str(tmp_path))}: .*{error}"):
+        TrialCheckpoint(tmp_path, {}, [0, 1], None).restore(lambda seeds: {"leaf": np.zeros(len(seeds))})
