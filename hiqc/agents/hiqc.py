@@ -15,12 +15,24 @@ open-loop. The high level is re-queried before every chunk, or (`high_requery: s
 c // k whole chunks that fit in c steps, through the evaluator's held goals.
 """
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from hiqc.agents.chunking import ChunkPolicy
 from hiqc.agents.hierarchy import Hierarchical, window_returns
 from hiqc.nets import ValueHead, expectile_loss, value_ensemble
+
+
+class LowGoals(NamedTuple):
+    """What the low-level terms read toward their goals (`HiQC.low_goals`)."""
+
+    critic: jax.Array  # Q_L and V_L's goal input at s (L3, L4)
+    bootstrap: jax.Array  # V_L's goal input at s_{i+k} (L4)
+    window: tuple[jax.Array, jax.Array, jax.Array]  # L4's k-step window: n, success, one-step reward
+    actor: jax.Array  # π_L's, z_w (L5)
+    advantage: jax.Array | None  # A_L's critics' goal input (L5); None: `critic`, whose outputs L5 reuses
 
 
 class HiQC(Hierarchical):
@@ -77,63 +89,60 @@ class HiQC(Hierarchical):
         """The goal input of Q_L and V_L: sg φ([s; g]), or the raw goal state."""
         return goals if self.raw_critic_goals else self.encode(frozen, observations, goals)
 
-    def low_window(self, batch):
-        """Goal rows and the k-step window (n, success, one-step reward) that Q_L and V_L learn from.
+    def low_goals(self, frozen, batch, z_value) -> LowGoals:
+        """The goals of L3-L5, with each φ evaluated once.
 
-        "value_mixture" (decisions: low-level value goals): the shared value goal j; success iff j is among the chunk's
-        k rows.
-        "subgoal": the c-step subgoal w = min(i + c, e(i)), which lies at least k rows ahead (k <= c and
-        i + k <= e(i)), so a chunk never reaches it: n = k, no success, reward -1.
+        Q_L and V_L's goal rows (decisions: low-level value goals) are "value_mixture", the shared value
+        goal j, whose sg φ at s is L1's `z_value`, with success iff j is among the chunk's k rows; or
+        "subgoal", the c-step subgoal w = min(i + c, e(i)), which lies at least k rows ahead (k <= c and
+        i + k <= e(i)), so a chunk never reaches it: n = k, no success, reward -1. They read the rows'
+        latent, or the rows themselves (`critic_goals`). π_L reads z_w = sg φ([s; s_w]), and A_L's critics
+        read w: with subgoal rows that is L3/L4's own input, so L5 reuses their outputs.
         """
+        s, s_w = batch["observations"], batch["low_actor_goals"]
+        z_w = self.encode(frozen, s, s_w)
         if self.config["low_value_goals"] == "subgoal":
             ones = jnp.ones_like(batch["rewards"])
-            return batch["low_actor_goals"], self.chunk_len * ones, jnp.zeros_like(ones), -ones
-        return batch["value_goals"], batch["chunk_steps"], batch["chunk_successes"], batch["rewards"]
+            rows, latent, window = s_w, z_w, (self.chunk_len * ones, jnp.zeros_like(ones), -ones)
+            advantage = None
+        else:
+            rows, latent = batch["value_goals"], jax.lax.stop_gradient(z_value)
+            window = (batch["chunk_steps"], batch["chunk_successes"], batch["rewards"])
+            advantage = s_w if self.raw_critic_goals else z_w
+        critic = rows if self.raw_critic_goals else latent
+        return LowGoals(critic, self.critic_goals(frozen, batch["chunk_observations"], rows), window, z_w, advantage)
+
+    def low_advantage(self, params, observations, goals, chunks):
+        """A_L = min_e Q_L(s, g, a) - V_L(s, g)."""
+        q = self.apply(params, "low_critic", observations, goals, chunks)
+        return q.min(0) - self.apply(params, "low_value", observations, goals)
 
     def loss(self, params, target_params, batch, key):
         c = self.config
-        s, s_k, chunks, s_w = (
-            batch["observations"],
-            batch["chunk_observations"],
-            batch["action_chunks"],
-            batch["low_actor_goals"],
-        )
+        s, s_k, chunks = batch["observations"], batch["chunk_observations"], batch["action_chunks"]
         frozen = jax.lax.stop_gradient(params)
         z_value = self.encode(params, s, batch["value_goals"])
         high_value_loss, high_value_metrics = self.high_value_loss(params, target_params, batch, z_value)
         high_actor_loss, high_actor_metrics = self.high_actor_loss(params, batch)
-
-        # Each network runs once per distinct input: the critics' goal latent at s is L1's φ (value goals)
-        # or L5's (subgoals) under stop-gradient, and with subgoal critic goals L5 reads L3/L4's outputs.
-        goals, steps, successes, rewards = self.low_window(batch)
-        critic_goal_is_subgoal = c["low_value_goals"] == "subgoal"
-        z_w = self.encode(frozen, s, s_w)
-        if self.raw_critic_goals:
-            z_v = goals
-        else:
-            z_v = z_w if critic_goal_is_subgoal else jax.lax.stop_gradient(z_value)
-        z_v_next = self.critic_goals(frozen, s_k, goals)
+        goals = self.low_goals(frozen, batch, z_value)
 
         # L3: V_L toward the target critics' min (GCIQL pattern).
-        q_target = self.nets["low_critic"].apply(target_params["low_critic"], s, z_v, chunks).min(0)
-        v = self.apply(params, "low_value", s, z_v)
+        q_target = self.nets["low_critic"].apply(target_params["low_critic"], s, goals.critic, chunks).min(0)
+        v = self.apply(params, "low_value", s, goals.critic)
         low_value_loss = expectile_loss(q_target - v, c["low_expectile"]).mean()
 
         # L4: k-step regression on the online V_L at s_{i+k} (no target for V_L).
-        returns, bootstrap = window_returns(steps, successes, rewards, c["discount"], c["window_reward"])
-        q_targets = returns + bootstrap * self.apply(frozen, "low_value", s_k, z_v_next)
-        q = self.apply(params, "low_critic", s, z_v, chunks)
+        returns, bootstrap = window_returns(*goals.window, c["discount"], c["window_reward"])
+        q_targets = returns + bootstrap * self.apply(frozen, "low_value", s_k, goals.bootstrap)
+        q = self.apply(params, "low_critic", s, goals.critic, chunks)
         low_critic_loss = jnp.square(q_targets - q).mean(1).sum()
 
         # L5: advantage-weighted chunk policy toward the c-step subgoal.
-        if critic_goal_is_subgoal:
+        if goals.advantage is None:
             low_advantage = jax.lax.stop_gradient(q.min(0) - v)
         else:
-            z_w_critic = s_w if self.raw_critic_goals else z_w
-            low_advantage = self.apply(frozen, "low_critic", s, z_w_critic, chunks).min(0) - self.apply(
-                frozen, "low_value", s, z_w_critic
-            )
-        errors = self.policy.errors(self.nets["low_actor"], params["low_actor"], key, s, z_w, chunks)
+            low_advantage = self.low_advantage(frozen, s, goals.advantage, chunks)
+        errors = self.policy.errors(self.nets["low_actor"], params["low_actor"], key, s, goals.actor, chunks)
         low_actor_loss = (self.awr(low_advantage, c["low_alpha"]) * errors).mean()
 
         total = high_value_loss + high_actor_loss + low_value_loss + low_critic_loss + low_actor_loss
