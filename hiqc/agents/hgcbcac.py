@@ -9,11 +9,7 @@ from hiqc.agents.hgcbc import HGCBC
 
 class HGCBCAC(HGCBC):
     """Config keys: `HGCBC`'s, and
-    chunk_size: k <= subgoal_steps, the actions of one low-level query.
+    chunk_size: k <= subgoal_steps, the actions of one low-level query (`Hierarchical.chunk_len`).
     """
 
     name = "hgcbcac"
-
-    @property
-    def chunk_len(self):
-        return self.config["chunk_size"]

@@ -46,8 +46,9 @@ class Hierarchical(Agent):
 
     @property
     def chunk_len(self) -> int:
-        """Actions per low-level query, executed open-loop (1 unless the low level acts in chunks)."""
-        return 1
+        """Actions per low-level query, executed open-loop: the method's `chunk_size` (HiQC's and
+        HGCBCAC's k), or 1 where it has none."""
+        return self.config.get("chunk_size", 1)
 
     @property
     def action_horizon(self):

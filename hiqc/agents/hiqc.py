@@ -51,10 +51,6 @@ class HiQC(Hierarchical):
     target_networks = ("high_value", "low_critic")
 
     @property
-    def chunk_len(self):
-        return self.config["chunk_size"]
-
-    @property
     def policy(self) -> ChunkPolicy:
         c = self.config
         return ChunkPolicy(c["policy"], self.hidden_dims, self.chunk_len * self.action_dim, c["flow_steps"])
