@@ -146,11 +146,14 @@ class Method:
     agent: str  # "<module>.<class>" under hiqc/agents/
     defaults: dict[str, Any]
     domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
+    # The class of each other `hierarchy_reading` (decisions: HGCBC reading B), as `agent` names one.
+    readings: dict[str, str] = dataclasses.field(default_factory=dict)
 
-    def agent_class(self) -> type[Agent]:
-        """The agent's class, imported on first use: resolving and checking configs (the sweep driver,
-        `hiqc sweep validate|status`) never imports JAX."""
-        module, name = self.agent.split(".")
+    def agent_class(self, config: dict[str, Any] | None = None) -> type[Agent]:
+        """The class a run of `config` builds (without one, the method's own), imported on first use:
+        resolving and checking configs (the sweep driver, `hiqc sweep validate|status`) never imports JAX."""
+        path = self.readings.get((config or {}).get("hierarchy_reading"), self.agent)
+        module, name = path.split(".")
         return getattr(importlib.import_module(f"hiqc.agents.{module}"), name)
 
 
@@ -187,6 +190,7 @@ HIERARCHY = {**HIGH_LEVEL, "high_expectile": 0.5, "window_reward": "discounted_s
 HIQC_SUBGOAL_STEPS = by_domain(25, 25, 100, 10, 10, 10)
 HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
+RAW_SUBGOALS = {"A": "hgcbc_raw.RawSubgoalHGCBC"}  # BC at both levels, toward raw subgoal states
 
 METHODS: dict[str, Method] = {
     "gcbc": Method("gcbc.GCBC", {}, {}),
@@ -226,11 +230,13 @@ METHODS: dict[str, Method] = {
         "hgcbc.HGCBC",
         {**HIERARCHY, "hierarchy_reading": "B"},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
     ),
     "hgcbcac": Method(
         "hgcbcac.HGCBCAC",
         {**HIERARCHY, "hierarchy_reading": "B", "chunk_size": 5},
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
     ),
     "hiqc": Method(
         "hiqc.HiQC",

@@ -55,7 +55,7 @@ class TrainingDiverged(RuntimeError):
 def make_agent(config: dict, obs_dim: int, action_dim: int) -> Agent:
     from hiqc.registry import METHODS
 
-    return METHODS[config["method"]].agent_class()(config, obs_dim, action_dim)
+    return METHODS[config["method"]].agent_class(config)(config, obs_dim, action_dim)
 
 
 def make_optimizer(config: dict) -> optax.GradientTransformation:

@@ -371,6 +371,19 @@ def test_hgcbc_losses_match_numpy(method, reading):
     np.testing.assert_allclose(float(total), high + low, rtol=1e-5)
 
 
+@pytest.mark.parametrize("method", ["hgcbc", "hgcbcac"])
+def test_the_hierarchy_reading_picks_the_agent_class(method):
+    from hiqc.agents.hgcbc import HGCBC
+    from hiqc.agents.hgcbc_raw import RawSubgoalHGCBC
+
+    k = 3 if method == "hgcbcac" else 1
+    chunk = {"chunk_size": k} if method == "hgcbcac" else {}
+    latent, raw = agent_for(method, hierarchy_reading="B", **chunk), agent_for(method, hierarchy_reading="A", **chunk)
+    assert isinstance(latent, HGCBC) and not isinstance(latent, RawSubgoalHGCBC)
+    assert type(raw) is RawSubgoalHGCBC and raw.chunk_len == latent.chunk_len == k
+    assert sorted(raw.nets) == ["high_actor", "low_actor"] and "phi" in latent.nets
+
+
 # ----- acting -----
 
 

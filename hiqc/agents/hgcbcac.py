@@ -1,7 +1,8 @@
 """HGCBCAC: HGCBC with a Gaussian low level over k-action chunks (decisions: HGCBCAC re-queries per chunk).
 
 π_L(a_{i:i+k} | s_i, subgoal) is a std-1 diagonal Gaussian over k·|A| numbers, start rows satisfy
-i + k <= e(i), and each query's k actions run open-loop before the high level is queried again.
+i + k <= e(i), and each query's k actions run open-loop before the high level is queried again. Reading A
+(`hierarchy_reading: A`) is `hgcbc_raw.RawSubgoalHGCBC` with this k.
 """
 
 from hiqc.agents.hgcbc import HGCBC
