@@ -20,7 +20,8 @@ from bench import common
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER_SWEEPS = ("paper_main", "ablation_flow", "sensitivity_chunk", "sensitivity_subgoal")
-# The paper's rate (README, "GPU-hours for the paper's 324 runs"): ~1.5 h per run of 10^6 steps.
+# The paper's rate: its implementation details give ~1.5 h per run of 10^6 steps (docs/performance.md,
+# On a GPU).
 PAPER_STEPS_PER_S = 185.0
 
 

@@ -28,9 +28,8 @@ def enable_compilation_cache(directory: str | Path | None = None) -> Path | None
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Every executable, however quick to compile. JAX's default threshold (1 s) would skip the policy,
-    # validation and sampler executables (a few hundred milliseconds each), and any threshold skips the
-    # ops that run eagerly one at a time: initializing a HiQC train state compiles over a hundred of them
-    # (tens to hundreds of ms each, 10-13 s of a trial's start on a CPU core), which the next trial on
-    # the node then loads.
+    # validation and sampler executables, and any threshold skips the ops that run eagerly one at a time:
+    # initializing a HiQC train state compiles over a hundred of them, which the next trial on the node
+    # then loads (docs/performance.md, "Compile once", has what they cost).
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path

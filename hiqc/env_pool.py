@@ -111,8 +111,8 @@ def serve(connection, dataset_id: str, count: int) -> None:
 
 
 # One BLAS thread per worker: OGBench's manipulation envs call numpy's linear algebra at every step, and
-# W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide (on two
-# cores, two workers went from 1.1x to 1.8x the in-process speed with this).
+# W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide
+# (docs/performance.md, Evaluation, has the speeds before and after).
 WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

@@ -31,9 +31,9 @@ from hiqc.schema import OVERALL_RESULT, TASK_IDS, task_result
 
 __all__ = ["Evaluator", "TASK_IDS", "evaluate_one_at_a_time", "make_env"]
 
-# A maze env costs ~2 MB and ~30 ms to build, so the pool holds every episode. A manipulation env costs
-# ~150 MB and ~1 s, and its physics (~3-4 ms a step) outweighs a batched policy call many times over,
-# so a few envs per process keep the cores busy.
+# A maze env is cheap to build, so the pool holds every episode. A manipulation env costs far more memory
+# and time to build, and its physics outweighs a batched policy call many times over, so a few envs per
+# process keep the cores busy (docs/performance.md, Evaluation, has the figures).
 MANIPULATION_DOMAINS = ("cube", "scene", "puzzle")
 MANIPULATION_ENVS_PER_PROCESS = 8
 # Policy calls are padded to a power of two of at least this many rows (one compile per size).
@@ -75,9 +75,9 @@ class Evaluator:
     processes, each owning a block of the envs, for envs whose physics dominates. lanes: the envs are
     split into this many groups stepped in turn, so that the workers step one group while this process
     computes the next group's actions; that needs a core for this process beside the workers' (on two
-    cores, 1 worker: 1.2x from two lanes; 2 workers: 0.8x), so the default is 2 when there are workers
-    and fewer of them than the machine's cores, else 1. Call `close` (or use the evaluator as a context
-    manager) to end the workers.
+    cores two lanes gained with one worker and lost with two: docs/performance.md, Evaluation), so the
+    default is 2 when there are workers and fewer of them than the machine's cores, else 1. Call `close`
+    (or use the evaluator as a context manager) to end the workers.
     """
 
     def __init__(
