@@ -79,8 +79,8 @@ def test_flow_sample_integrates_ten_euler_steps_and_clips():
 
 def test_flow_keeps_both_modes_where_the_gaussian_collapses_to_the_middle():
     positive, negative, middle = mode_fractions(train_policy("flow"))
-    # Each mode holds about half the samples (binomial noise at n = 2000 is ~1%); few fall between
-    # (measured: 44%/47% in the modes, 4.5% in the middle at seed 0; 6% at seed 1).
+    # Each mode holds about half the samples; few fall between (docs/test_calibration.md has the
+    # fractions measured).
     assert positive > 0.35 and negative > 0.35, (positive, negative)
     assert middle < 0.1, middle
 
@@ -92,7 +92,7 @@ def test_flow_keeps_both_modes_where_the_gaussian_collapses_to_the_middle():
 
 def test_advantage_weights_move_the_flow_to_the_favoured_mode():
     # Weighting the positive mode 9:1 makes the weighted target distribution 90% positive
-    # (measured: 90% / 8% at seed 0, 89% / 9% at seed 1).
+    # (docs/test_calibration.md has the fractions measured).
     positive, negative, _ = mode_fractions(train_policy("flow", weight_of_positive_mode=9.0))
     assert positive > 0.8, positive
     assert negative < 0.15, negative

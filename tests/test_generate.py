@@ -61,10 +61,10 @@ def test_maze_files_have_the_public_layout(maze_files):
 def test_maze_oracle_travels_and_reaches_goals(maze_files):
     data = _load(maze_files[0])
     # Following BFS waypoints at 0.2 units per step crosses many 4-unit cells in 200 steps; a
-    # noise-only policy (measured: 1-2 cells, almost never a goal) would not.
+    # noise-only policy would not (docs/test_calibration.md has both measured).
     for episode in data["observations"].reshape(EPISODES, ROWS, 2):
         assert len(_cells(episode)) >= 5
-    # Measured with the oracle: 1-4 goals per 200-step episode (mean ~2); noise only: ~0.05.
+    # The oracle reaches a goal in most episodes, noise almost never (docs/test_calibration.md).
     goals = [gen.run_episode(MAZE, STEPS, seed=0, index=i).goals_reached for i in range(EPISODES)]
     assert sum(goals) >= EPISODES
 
@@ -107,8 +107,8 @@ def test_cube_play_moves_the_cube(tmp_path):
     assert data["qpos"].dtype == np.float32 and data["qvel"].dtype == np.float32
     assert np.flatnonzero(data["terminals"]).tolist() == [rows - 1]
     assert _load(val)["observations"].shape == (rows, 28)
-    # The cube's free joint follows the 14 arm/gripper joints. The plan oracle picks it up within
-    # ~30 steps and carries it; an arm waving at random almost never touches it.
+    # The cube's free joint follows the 14 arm/gripper joints. The plan oracle picks it up early and
+    # carries it; an arm waving at random almost never touches it (docs/test_calibration.md).
     cube_xyz = data["qpos"][:, 14:17]
     assert np.linalg.norm(cube_xyz - cube_xyz[0], axis=1).max() > 0.05
     assert cube_xyz[:, 2].max() > 0.05  # lifted off the table (resting height 0.02)
@@ -125,8 +125,8 @@ def test_puzzle_play_presses_buttons(tmp_path):
         assert buttons.dtype == np.int64 and buttons.shape == (steps + 1, 9)
         assert set(np.unique(buttons)) <= {0, 1}
         presses += np.any(np.diff(buttons, axis=0) != 0, axis=1).sum()
-    # Measured over 8 episodes of 150 steps: the plan oracle presses 4-5 times per episode, a
-    # uniformly random arm 0-4 (mean ~1). Two episodes together separate them cleanly.
+    # The plan oracle presses buttons several times per episode, a uniformly random arm about once:
+    # two episodes together separate them cleanly (docs/test_calibration.md has the counts).
     assert presses >= 8
 
 

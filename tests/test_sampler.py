@@ -218,7 +218,7 @@ def test_future_goals_are_exact_at_five_million_rows(five_million_rows, geometri
     j = np.asarray(batch["value_goals"][:, 0]).astype(np.int64)
     end = (i // LONG_EPISODE + 1) * LONG_EPISODE - 2  # e(i): the row before the episode's last row
     own_end = i == end
-    assert (i > 4_000_000).any()  # the float32 rounding of row indices showed from ~4M rows on
+    assert (i > 4_000_000).any()  # where float32 rounding of row indices showed (docs/test_calibration.md)
     assert ((j >= i + 1) | own_end).all() and (j <= end).all() and (j[own_end] == i[own_end]).all()
 
 
