@@ -42,9 +42,10 @@ MLFLOW_START_TIMEOUT_S = 180.0
 # The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
 EMBEDDED_DATABASE = "mlflow.db"
 EMBEDDED_ARTIFACTS = "artifacts"
-# A metric write holds two of the store's connections at once (the run's, and its metrics' own session).
-# With SQLAlchemy's default pool of 15, about 15 writes in flight each hold one and wait for a second until
-# the pool times them out. SQLite connections cost only a file handle: one per session, no pool.
+# A metric write holds two of the store's connections at once (the run's, and its metrics' own session;
+# MLflow 3.18's SqlAlchemyStore.log_batch, no upstream issue found). With SQLAlchemy's default pool of 15,
+# about 15 writes in flight each hold one and wait for a second until the pool times them out. SQLite
+# connections cost only a file handle: one per session, no pool.
 EMBEDDED_POOL = {"MLFLOW_SQLALCHEMYSTORE_POOLCLASS": "NullPool"}
 # The most trials at once that the embedded server (one process over SQLite) was measured keeping up with,
 # each logging every half second (bench/tracking_load.py; figures in docs/reliability.md). Past it, a sweep

@@ -8,9 +8,10 @@ COMMAND starts) then gets one SIGTERM, and SIGKILL if it is still there `STOP_TI
 
 Why not a parent-death signal (prctl PR_SET_PDEATHSIG) in COMMAND itself: the kernel sends it again
 each time one of a multithreaded parent's threads exits, so a killed driver sends a burst of SIGTERMs.
-`mlflow server` forwards SIGTERM to its uvicorn process from a handler that takes a lock, and a second
-signal inside the first handler deadlocks it, leaving the server running (2 of 8 killed drivers with
-30 threads did).
+`mlflow server` (MLflow 3.18) forwards SIGTERM to its uvicorn process from a handler that takes a lock
+(the `threading.Event` of `_forward_signal`, added by mlflow/mlflow#20373; no upstream issue reports the
+deadlock), and a second signal inside the first handler deadlocks it, leaving the server running
+(docs/tracking.md has how often).
 """
 
 from __future__ import annotations

@@ -23,10 +23,10 @@ DEFAULT_PORT = 5000
 DEFAULT_WORKERS = 2
 CONNECT_TIMEOUT_S = 10
 # Each server process takes at most this many requests at once (the thread pool of MLflow 3's ASGI-to-WSGI
-# bridge, anyio's default), and a metric write (MLflow 3.18's SqlAlchemyStore.log_batch) holds two database
-# connections at once. A pool smaller than the requests in flight plus one can deadlock: every request
-# holds one connection and waits for a second, until the pool's timeout fails them all. So each process's
-# pool can open one connection more than it takes requests, and keeps a few of them open.
+# bridge, anyio's default), and a metric write (MLflow 3.18's SqlAlchemyStore.log_batch; no upstream issue
+# found) holds two database connections at once. A pool smaller than the requests in flight plus one can
+# deadlock: every request holds one connection and waits for a second, until the pool's timeout fails them
+# all. So each process's pool can open one connection more than it takes requests, and keeps a few of them open.
 REQUESTS_PER_WORKER = 40
 CONNECTIONS_PER_WORKER = REQUESTS_PER_WORKER + 1
 CONNECTIONS_KEPT = 8

@@ -2,7 +2,8 @@
 it, however that ends: here killed, from a process with many threads as a sweep driver has (Ray's,
 gRPC's, MLflow's). (Stopped by its starter, the sweep tests check that it leaves nothing behind.) A
 parent-death signal, which the server once relied on, arrives once per exiting thread, and `mlflow
-server` deadlocked on the second one in 4 of 6 such kills, so two kills find that 8 times in 9."""
+server` deadlocked on the second one in most such kills (docs/tracking.md has the count), so two kills
+would almost always have found it."""
 
 from __future__ import annotations
 
