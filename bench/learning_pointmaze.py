@@ -1,12 +1,12 @@
 """Learning comparison on a generated pointmaze dataset: methods trained with the same seeds, steps,
 batch and network size, evaluated in the real env (five tasks), success per task and overall.
 
-The paper's claim checked here is HiQC >= HIQL on pointmaze (its Table: 87 vs 47 on pointmaze-large
-at 10^6 steps, 512x3 networks, batch 1024). This is a small-compute version of that comparison: a
-dataset generated offline with the package's scripted oracle, and far fewer
-steps and smaller networks, so the numbers say which method learns faster under the same small
-budget, not what either reaches at the paper's budget. Every method keeps its own per-domain
-hyperparameters from the registry (HIQL: c = 25, expectile 0.7; HiQC: c = 25, k = 5, expectile 0.5).
+The paper's claim checked here is HiQC >= HIQL on pointmaze (its Table: 87 vs 47 on pointmaze-large at
+10^6 steps, 512x3 networks, batch 1024). This is a small-compute version of that comparison: a dataset
+generated offline with the package's scripted oracle, and far fewer steps and smaller networks, so the
+numbers say which method learns faster under the same small budget, not what either reaches at the
+paper's budget. Every method keeps its own per-domain hyperparameters from the registry (HIQL: c = 25,
+expectile 0.7; HiQC: c = 25, k = 5, expectile 0.5).
 
     python -m bench.learning_pointmaze                                  # HIQL vs HiQC, defaults below
     python -m bench.learning_pointmaze --methods hiql,hiqc,hgcbcac --seeds 0,1,2,3 --steps 20000

@@ -1,8 +1,8 @@
 """Display names and the paper's order for methods and tasks.
 
-The MLflow tags carry registry method names and OGBench dataset ids; tables and plots show the names
-the paper uses, in the paper's order. Anything not listed here keeps its raw
-name and sorts after the known ones, so a new method or task still shows up.
+The MLflow tags carry registry method names and OGBench dataset ids; tables and plots show the names the
+paper uses, in the paper's order. Anything not listed here keeps its raw name and sorts after the known
+ones, so a new method or task still shows up.
 """
 
 from __future__ import annotations

@@ -1,10 +1,9 @@
 """Sweeps submitted to a Ray cluster as Ray Jobs.
 
-`submit_sweep` (on the submitting machine) validates the spec, then submits a job whose working
-directory is this project (uploaded by Ray, which leaves out .git, .venv and what .gitignore lists) and whose
-environment carries the
-spec's text and the submitting checkout's git commit (the upload has no .git). `main` is that job's
-entrypoint: the sweep driver, run on the cluster, connecting to it through the $RAY_ADDRESS that Ray
+`submit_sweep` (on the submitting machine) validates the spec, then submits a job whose working directory is
+this project (uploaded by Ray, which leaves out .git, .venv and what .gitignore lists) and whose environment
+carries the spec's text and the submitting checkout's git commit (the upload has no .git). `main` is that
+job's entrypoint: the sweep driver, run on the cluster, connecting to it through the $RAY_ADDRESS that Ray
 Jobs sets.
 """
 

@@ -32,7 +32,8 @@ from hiqc.nets import (
     value_ensemble,
 )
 
-# q̂ is clipped before its logit: sigmoid outputs round to exactly 0 or 1 in float32 (decisions: clipped logit).
+# q̂ is clipped before its logit (decisions: clipped logit): sigmoid outputs round to exactly 0 or 1 in
+# float32.
 PROBABILITY_CLIP = 1e-5
 
 
@@ -188,9 +189,8 @@ class QChunking(Agent):
         return batch["action_chunks"][:, : self.policy_horizon * self.action_dim]
 
     def td_targets(self, params, batch):
-        """y = clip(R + γ^n·m·σ(V(s_{i+n}, g)), 0, 1) with the 0/1 reward R = γ^n·success (decisions: QC/DQC 0/1
-        reward);
-        V online under stop-gradient."""
+        """y = clip(R + γ^n·m·σ(V(s_{i+n}, g)), 0, 1) with the 0/1 reward R = γ^n·success
+        (decisions: QC/DQC 0/1 reward); V online under stop-gradient."""
         discount_n = self.config["discount"] ** batch["window_steps"]
         success = batch["window_successes"]
         next_value = jax.nn.sigmoid(

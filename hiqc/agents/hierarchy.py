@@ -2,9 +2,9 @@
 
 HIQL's goal representation φ([s; g]) feeds an ensemble V_H(s, g) = MLP_e([s, φ]) trained by implicit
 V-learning on **c-step** windows (clipped at the goal, a success, and at the trajectory end, not a
-success; decisions: window clipped at goal and trajectory end). The high actor π_H(z | s, g) is a constant-std Gaussian
-over the latent, trained by AWR toward sg(φ([s; s_ĩ])) of the state c steps ahead. φ is trained by the value
-loss only; everything else sees it under stop-gradient.
+success; decisions: window clipped at goal and trajectory end). The high actor π_H(z | s, g) is a
+constant-std Gaussian over the latent, trained by AWR toward sg(φ([s; s_ĩ])) of the state c steps ahead. φ
+is trained by the value loss only; everything else sees it under stop-gradient.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from hiqc.nets import GaussianActor, GoalRep, awr_weights, gaussian_log_prob, le
 def window_returns(steps, successes, one_step_rewards, discount: float, form: str):
     """(R, γ^n·m) of a window of n real steps toward the goal; the target is R + γ^n·m·V(s_{i+n}).
 
-    "discounted_sum" (decisions: summed window reward): R = -(1 - γ^n)/(1 - γ), the n rewards of -1 before the goal or
-    the window's end. "single": the literal one reward r(s_i, g) = 1[j = i] - 1 per window.
+    "discounted_sum" (decisions: summed window reward): R = -(1 - γ^n)/(1 - γ), the n rewards of -1 before
+    the goal or the window's end. "single": the literal one reward r(s_i, g) = 1[j = i] - 1 per window.
     """
     discount_n = discount**steps
     returns = one_step_rewards if form == "single" else -(1.0 - discount_n) / (1.0 - discount)
@@ -84,8 +84,8 @@ class Hierarchical(Agent):
         )
 
     def rep_inputs(self, observations, goals):
-        """φ's inputs: [s; g] (decisions: φ reads state and goal), or the goal alone (`goal_rep_input: goal`, as a
-        zero-width s)."""
+        """φ's inputs: [s; g] (decisions: φ reads state and goal), or the goal alone
+        (`goal_rep_input: goal`, as a zero-width s)."""
         if self.config["goal_rep_input"] == "goal":
             return observations[:, :0], goals
         return observations, goals
@@ -102,8 +102,8 @@ class Hierarchical(Agent):
         return awr_weights(advantages, alpha, self.config["awr_form"] == "divide")
 
     def subgoal(self, params, observations, goals):
-        """The latent the low level acts toward: π_H's mean, length-normalized to √rep_dim (decisions: subgoal is π_H's
-        mean)."""
+        """The latent the low level acts toward: π_H's mean, length-normalized to √rep_dim
+        (decisions: subgoal is π_H's mean)."""
         return length_normalize(self.apply(params, "high_actor", observations, goals))
 
     def high_value_loss(self, params, target_params, batch, z):

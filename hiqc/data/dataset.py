@@ -119,10 +119,10 @@ def shortest_episode_rows(arrays: dict[str, np.ndarray]) -> int:
 def to_device(arrays: dict[str, np.ndarray], start_horizon: int = 0, narrow_goals: bool = False) -> Dataset:
     """Build the device dataset.
 
-    start_horizon K: start rows satisfy i + K <= e(i), so a chunk a_i..a_{i+K-1} and its K-step next
-    state s_{i+K} lie inside the trajectory (decisions: chunk starts inside the trajectory; K = 0 keeps every valid
-    row). narrow_goals: random goals
-    are drawn from the same narrowed rows (DQC's rule) instead of from all valid rows.
+    start_horizon K: start rows satisfy i + K <= e(i), so a chunk a_i..a_{i+K-1} and its K-step next state
+    s_{i+K} lie inside the trajectory (decisions: chunk starts inside the trajectory; K = 0 keeps every
+    valid row). narrow_goals: random goals are drawn from the same narrowed rows (DQC's rule) instead of
+    from all valid rows.
     """
     if start_horizon < 0:
         fail(f"start_horizon must be >= 0, got {start_horizon}")

@@ -40,8 +40,8 @@ class SamplerConfig:
     value_goals:   relabelled value goals with one-step success/reward/mask.
     actor_goals:   flat actor goals; with `subgoal_steps` they instead drive the high-level actor goal.
     subgoal_steps: c, HIQL's hierarchical goals: low subgoal min(i+c, e), high goal and target.
-    value_window:  H, multi-step value targets toward the value goal (decisions: window clipped at goal and
-                   trajectory end).
+    value_window:  H, multi-step value targets toward the value goal
+                   (decisions: window clipped at goal and trajectory end).
     chunk_size:    K, action chunks a_{i:i+K}, the K-step next state s_{i+K} and a K-step window.
                    The dataset's start rows must be narrowed to i + K <= e(i) (`to_device`).
     clip_actions:  clip dataset actions to +-(1 - 1e-5) (flow and chunk policies).
@@ -100,8 +100,8 @@ def mixture_goals(key, data: Dataset, rows, traj_end, mix: GoalMix, discount: fl
 
 
 def goal_window(rows, goals, traj_end, horizon: int) -> tuple[jax.Array, jax.Array]:
-    """(n, success) of an H-step window from `rows` toward `goals` (decisions: window clipped at goal and trajectory
-    end).
+    """(n, success) of an H-step window from `rows` toward `goals`
+    (decisions: window clipped at goal and trajectory end).
 
     n is the number of real steps the window covers: the steps to the goal when it lies inside the
     window, else H, cut short at the trajectory end. success is 1 only when the window ends on the
