@@ -1,11 +1,11 @@
 """Aggregate metrics across tasks: interquartile mean (IQM) and probability of improvement.
 
 These are the definitions of rliable (Agarwal et al., 2021, "Deep RL at the Edge of the Statistical
-Precipice"), with the same stratified bootstrap (runs resampled within each task). rliable itself is
-not used: its current release (1.2.0) passes `random_state` to `arch.bootstrap`, which arch >= 6 no
-longer accepts, and arch 5.x has no wheels built against NumPy 2, so rliable cannot run with the
-project's NumPy/pandas. The definitions are a few lines on top of scipy (`trim_mean`, the
-Mann-Whitney U statistic) and are tested against scipy's own functions.
+Precipice"), with the same stratified bootstrap (runs resampled within each task). rliable itself is not
+used: its current release (1.2.0) passes `random_state` to `arch.bootstrap`, which arch >= 6 no longer
+accepts, and arch 5.x has no wheels built against NumPy 2, so rliable cannot run with the project's
+NumPy/pandas (no upstream issue found in google-research/rliable). The definitions are a few lines on
+top of scipy (`trim_mean`, the Mann-Whitney U statistic) and are tested against scipy's own functions.
 
 Scores are given per task: one 1-D array of per-seed scores for each task, so tasks may have different
 numbers of seeds.

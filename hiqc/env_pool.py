@@ -44,9 +44,10 @@ class LocalEnvs:
     def reset(self, slots: np.ndarray, seeds: np.ndarray, tasks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Start an episode of task `tasks[i]`, reset with `seeds[i]`, in each slot; (observations, goals)."""
         observations, goals = [], []
-        # OGBench's maze envs draw the start noise from numpy's global generator, and their settling
-        # steps sample the action space's own generator: seed both (restoring the global one after), so
-        # an episode depends only on its seed and not on what ran before it in this process.
+        # OGBench's maze envs (ogbench 1.2.2, locomaze/maze.py; no upstream issue found) draw the start
+        # noise from numpy's global generator, and their settling steps sample the action space's own
+        # generator: seed both (restoring the global one after), so an episode depends only on its seed
+        # and not on what ran before it in this process.
         global_state = np.random.get_state()
         try:
             for slot, seed, task in zip(slots, seeds, tasks):
