@@ -4,11 +4,11 @@ tracking server, and Ray Jobs for submitted sweeps.
 What listens where (Ray 2.61, measured with `ss -ltnp`; docs/tracking.md has the table):
 
 - on 127.0.0.1 only: the embedded MLflow server and the local Ray's dashboard (`dashboard_host`);
-- on all interfaces: the local Ray's GCS, raylet (node manager and object manager), every worker's
-  gRPC server, the dashboard agent's gRPC port and Ray's metrics ports (44217, 44227). Ray 2.61 has no
-  option to narrow them: `ray.init` maps a loopback `_node_ip_address` to the machine's address, and
-  its gRPC servers bind 0.0.0.0. Only `ray start --node-ip-address=127.0.0.1` (the tests' clusters)
-  advertises loopback, and its gRPC servers still bind every interface.
+- on all interfaces: the local Ray's GCS, raylet (node manager and object manager), every worker's gRPC
+  server, the dashboard agent's gRPC port and Ray's metrics ports. Ray 2.61 has no option to narrow
+  them: `ray.init` maps a loopback `_node_ip_address` to the machine's address, and its gRPC servers
+  bind 0.0.0.0. Only `ray start --node-ip-address=127.0.0.1` (the tests' clusters) advertises loopback,
+  and its gRPC servers still bind every interface.
 
 So whoever can reach this machine can reach those ports, and Ray's token authentication is what keeps
 them from running code on it: the local Ray is started with `RAY_AUTH_MODE=token` unless the caller
