@@ -44,9 +44,10 @@ class LocalEnvs:
     def reset(self, slots: np.ndarray, seeds: np.ndarray, tasks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Start an episode of task `tasks[i]`, reset with `seeds[i]`, in each slot; (observations, goals)."""
         observations, goals = [], []
-        # OGBench's maze envs draw the start noise from numpy's global generator, and their settling
-        # steps sample the action space's own generator: seed both (restoring the global one after), so
-        # an episode depends only on its seed and not on what ran before it in this process.
+        # OGBench's maze envs (ogbench 1.2.2, locomaze/maze.py; no upstream issue found) draw the start
+        # noise from numpy's global generator, and their settling steps sample the action space's own
+        # generator: seed both (restoring the global one after), so an episode depends only on its seed
+        # and not on what ran before it in this process.
         global_state = np.random.get_state()
         try:
             for slot, seed, task in zip(slots, seeds, tasks):
@@ -111,8 +112,8 @@ def serve(connection, dataset_id: str, count: int) -> None:
 
 
 # One BLAS thread per worker: OGBench's manipulation envs call numpy's linear algebra at every step, and
-# W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide (on two
-# cores, two workers went from 1.1x to 1.8x the in-process speed with this).
+# W workers each running a multi-threaded BLAS oversubscribe the cores they are meant to divide
+# (docs/performance.md, Evaluation, has the speeds before and after).
 WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

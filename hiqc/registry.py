@@ -33,11 +33,14 @@ CHOSEN_BY_ARGUMENTS = {"method": "--method", "env": "--env"}
 class Method:
     agent: str  # "<module>.<class>" under hiqc/agents/
     domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
+    # The class of each other `hierarchy_reading` (decisions: HGCBC reading B), as `agent` names one.
+    readings: dict[str, str] = dataclasses.field(default_factory=dict)
 
-    def agent_class(self) -> type[Agent]:
-        """The agent's class, imported on first use: resolving and checking configs (the sweep driver,
-        `hiqc sweep validate|status`) never imports JAX."""
-        module, name = self.agent.split(".")
+    def agent_class(self, config: dict[str, Any] | None = None) -> type[Agent]:
+        """The class a run of `config` builds (without one, the method's own), imported on first use:
+        resolving and checking configs (the sweep driver, `hiqc sweep validate|status`) never imports JAX."""
+        path = self.readings.get((config or {}).get("hierarchy_reading"), self.agent)
+        module, name = path.split(".")
         return getattr(importlib.import_module(f"hiqc.agents.{module}"), name)
 
     @functools.cached_property
@@ -91,6 +94,7 @@ Q_AGG = by_domain("mean", "mean", "mean", "min", "mean", "mean")  # decisions: q
 HIQC_SUBGOAL_STEPS = by_domain(25, 25, 100, 10, 10, 10)
 HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
+RAW_SUBGOALS = {"A": "hgcbc_raw.RawSubgoalHGCBC"}  # BC at both levels, toward raw subgoal states
 
 METHODS: dict[str, Method] = {
     "gcbc": Method("gcbc.GCBC", {}),
@@ -122,10 +126,12 @@ METHODS: dict[str, Method] = {
     "hgcbc": Method(
         "hgcbc.HGCBC",
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
     ),
     "hgcbcac": Method(
         "hgcbcac.HGCBCAC",
         per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
     ),
     "hiqc": Method(
         "hiqc.HiQC",

@@ -4,11 +4,11 @@ tracking server, and Ray Jobs for submitted sweeps.
 What listens where (Ray 2.61, measured with `ss -ltnp`; docs/tracking.md has the table):
 
 - on 127.0.0.1 only: the embedded MLflow server and the local Ray's dashboard (`dashboard_host`);
-- on all interfaces: the local Ray's GCS, raylet (node manager and object manager), every worker's
-  gRPC server, the dashboard agent's gRPC port and Ray's metrics ports (44217, 44227). Ray 2.61 has no
-  option to narrow them: `ray.init` maps a loopback `_node_ip_address` to the machine's address, and
-  its gRPC servers bind 0.0.0.0. Only `ray start --node-ip-address=127.0.0.1` (the tests' clusters)
-  advertises loopback, and its gRPC servers still bind every interface.
+- on all interfaces: the local Ray's GCS, raylet (node manager and object manager), every worker's gRPC
+  server, the dashboard agent's gRPC port and Ray's metrics ports. Ray 2.61 has no option to narrow
+  them: `ray.init` maps a loopback `_node_ip_address` to the machine's address, and its gRPC servers
+  bind 0.0.0.0. Only `ray start --node-ip-address=127.0.0.1` (the tests' clusters) advertises loopback,
+  and its gRPC servers still bind every interface.
 
 So whoever can reach this machine can reach those ports, and Ray's token authentication is what keeps
 them from running code on it: the local Ray is started with `RAY_AUTH_MODE=token` unless the caller
@@ -42,9 +42,10 @@ MLFLOW_START_TIMEOUT_S = 180.0
 # The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
 EMBEDDED_DATABASE = "mlflow.db"
 EMBEDDED_ARTIFACTS = "artifacts"
-# A metric write holds two of the store's connections at once (the run's, and its metrics' own session).
-# With SQLAlchemy's default pool of 15, about 15 writes in flight each hold one and wait for a second until
-# the pool times them out. SQLite connections cost only a file handle: one per session, no pool.
+# A metric write holds two of the store's connections at once (the run's, and its metrics' own session;
+# MLflow 3.18's SqlAlchemyStore.log_batch, no upstream issue found). With SQLAlchemy's default pool of 15,
+# about 15 writes in flight each hold one and wait for a second until the pool times them out. SQLite
+# connections cost only a file handle: one per session, no pool.
 EMBEDDED_POOL = {"MLFLOW_SQLALCHEMYSTORE_POOLCLASS": "NullPool"}
 # The most trials at once that the embedded server (one process over SQLite) was measured keeping up with,
 # each logging every half second (bench/tracking_load.py; figures in docs/reliability.md). Past it, a sweep

@@ -45,7 +45,8 @@ KEYS = (
     Default("value_geom_sample", False),
 )
 
-# q̂ is clipped before its logit: sigmoid outputs round to exactly 0 or 1 in float32 (decisions: clipped logit).
+# q̂ is clipped before its logit (decisions: clipped logit): sigmoid outputs round to exactly 0 or 1 in
+# float32.
 PROBABILITY_CLIP = 1e-5
 
 
@@ -194,9 +195,8 @@ class QChunking(Agent):
         return batch["action_chunks"][:, : self.policy_horizon * self.action_dim]
 
     def td_targets(self, params, batch):
-        """y = clip(R + γ^n·m·σ(V(s_{i+n}, g)), 0, 1) with the 0/1 reward R = γ^n·success (decisions: QC/DQC 0/1
-        reward);
-        V online under stop-gradient."""
+        """y = clip(R + γ^n·m·σ(V(s_{i+n}, g)), 0, 1) with the 0/1 reward R = γ^n·success
+        (decisions: QC/DQC 0/1 reward); V online under stop-gradient."""
         discount_n = self.config["discount"] ** batch["window_steps"]
         success = batch["window_successes"]
         next_value = jax.nn.sigmoid(
