@@ -85,41 +85,36 @@ def wheelhouse() -> Path:
 
 
 @pytest.mark.slow
-def test_an_offline_install_from_a_wheelhouse_runs(tmp_path, wheelhouse):
-    project = checkout_copy(tmp_path / "project")
-    done = subprocess.run(
-        offline(["bash", "scripts/setup.sh", "--wheelhouse", str(wheelhouse)]),
-        cwd=project,
-        env=offline_env(),
-        capture_output=True,
-        text=True,
-        timeout=1200,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
-    help_text = subprocess.run(
-        [str(project / ".venv" / "bin" / "hiqc"), "--help"], capture_output=True, text=True, timeout=300
-    )
-    assert help_text.returncode == 0 and "doctor" in help_text.stdout and "sweep" in help_text.stdout, help_text
-
-
-@pytest.mark.slow
-def test_a_wheelhouse_without_a_needed_wheel_is_one_line_naming_it(tmp_path, wheelhouse):
+def test_an_offline_install_from_a_wheelhouse_runs_and_a_missing_wheel_is_one_line(tmp_path, wheelhouse):
+    """Offline, from a wheelhouse lacking one wheel, setup names it in one line; from the whole
+    wheelhouse, in the same checkout (as a user would run it again), it installs and `hiqc` runs."""
     lacking = tmp_path / "lacking"
     lacking.mkdir()
     for path in wheelhouse.iterdir():
         if not path.name.startswith("tqdm-"):
             (lacking / path.name).symlink_to(path)
     project = checkout_copy(tmp_path / "project")
-    done = subprocess.run(
-        offline(["bash", "scripts/setup.sh", "--wheelhouse", str(lacking)]),
-        cwd=project,
-        env=offline_env(),
-        capture_output=True,
-        text=True,
-        timeout=600,
+
+    def setup(directory: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            offline(["bash", "scripts/setup.sh", "--wheelhouse", str(directory)]),
+            cwd=project,
+            env=offline_env(),
+            capture_output=True,
+            text=True,
+            timeout=1200,
+        )
+
+    refused = setup(lacking)
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1, refused.stdout + refused.stderr
+    assert refused.stderr.startswith(f"setup: the wheelhouse {lacking} has no wheel for tqdm"), refused.stderr
+
+    done = setup(wheelhouse)
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    help_text = subprocess.run(
+        [str(project / ".venv" / "bin" / "hiqc"), "--help"], capture_output=True, text=True, timeout=300
     )
-    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stdout + done.stderr
-    assert done.stderr.startswith(f"setup: the wheelhouse {lacking} has no wheel for tqdm"), done.stderr
+    assert help_text.returncode == 0 and "doctor" in help_text.stdout and "sweep" in help_text.stdout, help_text
 
 
 def test_setup_refuses_a_directory_that_is_not_a_wheelhouse(tmp_path):

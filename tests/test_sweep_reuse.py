@@ -27,68 +27,6 @@ def sha256_of(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-@pytest.mark.slow
-def test_a_second_sweep_trains_only_its_own_runs_and_takes_the_shared_ones(tmp_path):
-    first_spec = write_spec(tmp_path, "first", environments=[GENERATED], seeds=[0, 1])
-    first = load_spec(first_spec)
-    ran = hiqc("sweep", "run", str(first_spec), env=base_env())
-    assert ran.returncode == 0, ran.stdout[-4000:] + ran.stderr[-4000:]
-    database = first.directory / "mlflow" / "mlflow.db"
-    before = sha256_of(database)
-    sources = {run.data.tags[RUN_IDENTITY_TAG]: run for run in runs_of(store_of(first), "first")}
-
-    # Its runs at batch 64 are the first sweep's (the same computation under another name and layout).
-    second_spec = write_spec(
-        tmp_path,
-        "second",
-        environments=[GENERATED],
-        seeds=[0, 1],
-        grid={"batch_size": [TINY_OVERRIDES["batch_size"], 32]},
-    )
-    second = load_spec(second_spec)
-    result = hiqc("sweep", "run", str(second_spec), env=base_env())
-    output = result.stdout + result.stderr
-    assert result.returncode == 0, output[-6000:]
-    shared = [run for run in second.runs if run.config["batch_size"] == TINY_OVERRIDES["batch_size"]]
-    for run in second.runs:
-        reused = re.search(rf"^\d\d:\d\d:\d\d reused +{re.escape(run.name)}  experiment", output, re.MULTILINE)
-        started = re.search(rf"^\d\d:\d\d:\d\d started +{re.escape(run.name)}$", output, re.MULTILINE)
-        assert (bool(reused), bool(started)) == ((True, False) if run in shared else (False, True)), (run.name, output)
-    assert sha256_of(database) == before  # the first sweep's store is only read
-
-    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store_of(second), "second")}
-    assert set(runs) == {run.key for run in second.runs}
-    assert all(run.info.status == "FINISHED" for run in runs.values())
-    for run_spec in shared:
-        copy = runs[run_spec.key]
-        source = sources[copy.data.tags[RUN_IDENTITY_TAG]]
-        assert json.loads(copy.data.tags[REUSED_FROM_TAG])["run_id"] == source.info.run_id
-        assert copy.data.tags["hiqc.sweep"] == "second" and copy.info.run_name == run_spec.name
-        assert copy.data.params == source.data.params and copy.data.metrics == source.data.metrics
-        for metric in (train_metric("total_loss"), STEPS_PER_SECOND_METRIC):
-            assert steps(store_of(second), copy.info.run_id, metric) == steps(
-                store_of(first), source.info.run_id, metric
-            )
-        assert [item.dataset.digest for item in copy.inputs.dataset_inputs] == [
-            item.dataset.digest for item in source.inputs.dataset_inputs
-        ]
-
-    storage = str(second.directory.parent)
-    status = hiqc("sweep", "status", "second", "--storage", storage, env=base_env())
-    assert "sweep second: 4 finished (2 reused)" in status.stdout, status.stdout + status.stderr
-    report = hiqc("report", "second", "--storage", storage, "--out", str(tmp_path / "report"), env=base_env())
-    assert report.returncode == 0, report.stdout + report.stderr
-    page = (tmp_path / "report" / "report.html").read_text()
-    assert all(run.variant in page for run in second.runs)
-
-    # Resumed, it copies nothing again and trains nothing.
-    resumed = hiqc("sweep", "resume", "second", "--storage", storage, env=base_env())
-    assert resumed.returncode == 0, resumed.stdout[-4000:] + resumed.stderr[-4000:]
-    assert not re.search(r"^\S+ (reused|started) ", resumed.stdout, re.MULTILINE), resumed.stdout
-    assert len(runs_of(store_of(second), "second")) == 4
-    assert sha256_of(database) == before
-
-
 def test_a_copy_cut_short_is_never_finished_and_its_run_trains(tmp_path, capsys):
     """The sweep's tracking server goes away in the middle of a copy: the copy is never FINISHED, and the
     trial attaching to the run (the server back) deletes it and trains the run itself."""
@@ -149,7 +87,10 @@ def test_a_copy_cut_short_is_never_finished_and_its_run_trains(tmp_path, capsys)
 
 
 @pytest.mark.slow
-def test_an_extended_sweep_trains_exactly_its_new_seed(tmp_path):
+def test_a_sweep_grows_and_a_second_sweep_trains_only_its_own_runs(tmp_path):
+    """A finished sweep extended by a seed trains exactly that seed; a second sweep then trains only its
+    own runs and copies the ones the first computed, reading the first's store only; the first, shrunk
+    to one seed, drops the other from its status."""
     spec_path = write_spec(tmp_path, "growing", environments=[GENERATED], seeds=[0])
     never = hiqc("sweep", "run", str(spec_path), "--extend", env=base_env())
     assert never.returncode == 2 and never.stderr.count("\n") == 1, never.stderr
@@ -172,7 +113,62 @@ def test_an_extended_sweep_trains_exactly_its_new_seed(tmp_path):
     assert set(runs) == {run.key for run in grown.runs} and all(r.info.status == "FINISHED" for r in runs.values())
     assert runs[first.data.tags[RUN_KEY_TAG]].info.end_time == first.info.end_time  # untouched
 
-    # Seed 0 dropped: its run stays in MLflow and leaves the sweep's status.
+    # A second sweep: its runs at batch 64 are the first sweep's (the same computation under another name
+    # and layout).
+    database = grown.directory / "mlflow" / "mlflow.db"
+    before = sha256_of(database)
+    sources = {run.data.tags[RUN_IDENTITY_TAG]: run for run in runs_of(store_of(grown), "growing")}
+    second_spec = write_spec(
+        tmp_path,
+        "second",
+        environments=[GENERATED],
+        seeds=[0, 1],
+        grid={"batch_size": [TINY_OVERRIDES["batch_size"], 32]},
+    )
+    second = load_spec(second_spec)
+    result = hiqc("sweep", "run", str(second_spec), env=base_env())
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-6000:]
+    shared = [run for run in second.runs if run.config["batch_size"] == TINY_OVERRIDES["batch_size"]]
+    for run in second.runs:
+        reused = re.search(rf"^\d\d:\d\d:\d\d reused +{re.escape(run.name)}  experiment", output, re.MULTILINE)
+        started = re.search(rf"^\d\d:\d\d:\d\d started +{re.escape(run.name)}$", output, re.MULTILINE)
+        assert (bool(reused), bool(started)) == ((True, False) if run in shared else (False, True)), (run.name, output)
+    assert sha256_of(database) == before  # the first sweep's store is only read
+
+    runs = {run.data.tags[RUN_KEY_TAG]: run for run in runs_of(store_of(second), "second")}
+    assert set(runs) == {run.key for run in second.runs}
+    assert all(run.info.status == "FINISHED" for run in runs.values())
+    for run_spec in shared:
+        copy = runs[run_spec.key]
+        source = sources[copy.data.tags[RUN_IDENTITY_TAG]]
+        assert json.loads(copy.data.tags[REUSED_FROM_TAG])["run_id"] == source.info.run_id
+        assert copy.data.tags["hiqc.sweep"] == "second" and copy.info.run_name == run_spec.name
+        assert copy.data.params == source.data.params and copy.data.metrics == source.data.metrics
+        for metric in (train_metric("total_loss"), STEPS_PER_SECOND_METRIC):
+            assert steps(store_of(second), copy.info.run_id, metric) == steps(
+                store_of(grown), source.info.run_id, metric
+            )
+        assert [item.dataset.digest for item in copy.inputs.dataset_inputs] == [
+            item.dataset.digest for item in source.inputs.dataset_inputs
+        ]
+
+    storage = str(second.directory.parent)
+    status = hiqc("sweep", "status", "second", "--storage", storage, env=base_env())
+    assert "sweep second: 4 finished (2 reused)" in status.stdout, status.stdout + status.stderr
+    report = hiqc("report", "second", "--storage", storage, "--out", str(tmp_path / "report"), env=base_env())
+    assert report.returncode == 0, report.stdout + report.stderr
+    page = (tmp_path / "report" / "report.html").read_text()
+    assert all(run.variant in page for run in second.runs)
+
+    # Resumed, it copies nothing again and trains nothing.
+    resumed = hiqc("sweep", "resume", "second", "--storage", storage, env=base_env())
+    assert resumed.returncode == 0, resumed.stdout[-4000:] + resumed.stderr[-4000:]
+    assert not re.search(r"^\S+ (reused|started) ", resumed.stdout, re.MULTILINE), resumed.stdout
+    assert len(runs_of(store_of(second), "second")) == 4
+    assert sha256_of(database) == before
+
+    # The first sweep without seed 0: its run stays in MLflow and leaves the sweep's status.
     spec_path = write_spec(tmp_path, "growing", environments=[GENERATED], seeds=[1])
     shrunk = hiqc("sweep", "run", str(spec_path), "--extend", env=base_env())
     assert shrunk.returncode == 0, shrunk.stdout[-4000:] + shrunk.stderr[-4000:]
