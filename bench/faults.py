@@ -60,7 +60,7 @@ from bench.local_cluster import (
     trial_workers,
     wait_until,
 )
-from hiqc.schema import ATTEMPTS_TAG, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC
+from hiqc.schema import ATTEMPTS_TAG, FAILURE_TAG, STEPS_PER_SECOND_METRIC, run_key_of
 from orchestration.cluster import MlflowServer
 from orchestration.datasets import NODE_CACHE
 from orchestration.sweep import parse_spec
@@ -357,7 +357,7 @@ def measure(sweep: Sweep, wall_s: float) -> dict:
         tags.setdefault(run_id, {})[key] = value
     by_key: dict[str, list[str]] = {}
     for run_id, run_tags in tags.items():
-        by_key.setdefault(run_tags.get(RUN_KEY_TAG), []).append(run_id)
+        by_key.setdefault(run_key_of(run_tags), []).append(run_id)
     counts = query(
         bed,
         "SELECT metrics.run_uuid, metrics.key, metrics.step, count(*) FROM metrics "

@@ -20,9 +20,10 @@ SWEEP_TAG = "hiqc.sweep"
 METHOD_TAG = "hiqc.method"
 ENV_TAG = "hiqc.env"
 SEED_TAG = "hiqc.seed"
-# The key of one run. Persisted name, kept from when a run was called a trial: stores written earlier
-# must still be read.
-RUN_KEY_TAG = "hiqc.trial_key"
+# The key of one run; runs written before it had this name carry it as OLD_RUN_KEY_TAG, and still read
+# (`run_key_of`).
+RUN_KEY_TAG = "hiqc.run_key"
+OLD_RUN_KEY_TAG = "hiqc.trial_key"
 VARIANT_TAG = "hiqc.variant"
 OVERRIDES_TAG = "hiqc.overrides"
 AXIS_TAG_PREFIX = "hiqc.axis."
@@ -79,6 +80,11 @@ PROGRESS_METRIC = STEPS_PER_SECOND_METRIC
 # `task5` and `overall` (the mean of the task rates).
 TASK_IDS = (1, 2, 3, 4, 5)
 OVERALL_RESULT = "overall"
+
+
+def run_key_of(tags: dict[str, str]) -> str | None:
+    """A run's key, from its tags, under the tag's name now or before."""
+    return tags.get(RUN_KEY_TAG, tags.get(OLD_RUN_KEY_TAG))
 
 
 def train_metric(loss: str) -> str:

@@ -42,7 +42,7 @@ from orchestration.tracking import (
     without_credentials,
 )
 from orchestration.tracking_writes import RetryingClient
-from orchestration.trainable import TRIAL_KEY, TrialNames, TrialRuntime, preemptible, run_trial
+from orchestration.trainable import TRIAL_PARAM, TrialNames, TrialRuntime, preemptible, run_trial
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
 # resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
@@ -124,7 +124,7 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
     names = TrialNames(sweep.trials, extensions_of(sweep))
     return tune.Tuner(
         trainable,
-        param_space={TRIAL_KEY: tune.grid_search([trial.key for trial in trials])},
+        param_space={TRIAL_PARAM: tune.grid_search([trial.key for trial in trials])},
         tune_config=tune.TuneConfig(
             max_concurrent_trials=sweep.spec.max_concurrent_trials,
             reuse_actors=False,
@@ -327,7 +327,7 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
                 run.key: error_reason(result.error)
                 for result in results
                 if result.error
-                for run in runtime.trials[result.config[TRIAL_KEY]].runs
+                for run in runtime.trials[result.config[TRIAL_PARAM]].runs
             }
         finally:
             settle_runs(client, experiment_id, sweep.name, errors)

@@ -20,11 +20,11 @@ from hiqc.schema import (
     LEFT_SWEEP_TAG,
     REUSED_FROM_TAG,
     RUN_IDENTITY_TAG,
-    RUN_KEY_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SPEC_ARTIFACT,
     SWEEP_TAG,
     VERSIONS_TAG,
+    run_key_of,
 )
 from orchestration import cluster
 from orchestration.identity import Identity
@@ -193,7 +193,7 @@ def runs_by_key(client, experiment_id: str) -> dict[str, list]:
     while True:
         page = client.search_runs([experiment_id], max_results=RUNS_PAGE_SIZE, page_token=token)
         for run in page:
-            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), []).append(run)
+            runs.setdefault(run_key_of(run.data.tags), []).append(run)
         token = page.token
         if not token:
             return {

@@ -1,7 +1,7 @@
 """MLflow bookkeeping of a sweep, written exactly as docs/tracking.md says (the dashboards read that).
 
-Each run (one seed of a trial) has exactly one MLflow run, found again by its run key (the `hiqc.trial_key`
-tag, a name kept from before): a retried or resumed run re-attaches to it, and metric steps at or below
+Each run (one seed of a trial) has exactly one MLflow run, found again by its run key (the `hiqc.run_key`
+tag, or the name it had before): a retried or resumed run re-attaches to it, and metric steps at or below
 the last step already logged are skipped, so a run that repeats steps after restoring an older
 checkpoint never logs a step twice. Metrics go through the trial's `MetricWriter` (in the background);
 the other writes of a run are few and wait for the server, riding out its outages the same way. The
@@ -30,6 +30,7 @@ from hiqc.schema import (
     EXPERIMENT_KIND_TAG,
     FAILURE_TAG,
     MODEL_TRAINING_KIND,
+    OLD_RUN_KEY_TAG,
     PROGRESS_METRIC,
     REUSED_FROM_TAG,
     RUN_KEY_TAG,
@@ -40,6 +41,7 @@ from hiqc.schema import (
     axis_value_label,
     eval_metric,
     hiqc_tags,
+    run_key_of,
 )
 from orchestration.datasets import DatasetRecord
 from orchestration.identity import Identity
@@ -187,8 +189,11 @@ def one_line(text: str) -> str:
 
 
 def runs_of_key(client, experiment_id: str, key: str) -> list:
-    """The active MLflow runs of run key `key`, oldest first (ties by run id)."""
-    runs = client.search_runs([experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'")
+    """The active MLflow runs of run key `key`, oldest first (ties by run id); a run written before the
+    key's tag was renamed is found under the old name."""
+    runs = client.search_runs([experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'") or (
+        client.search_runs([experiment_id], filter_string=f"tags.`{OLD_RUN_KEY_TAG}` = '{key}'")
+    )
     return sorted(runs, key=lambda run: (run.info.start_time, run.info.run_id))
 
 
@@ -227,7 +232,7 @@ def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
             page_token=token,
         )
         for run in page:
-            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), run)
+            runs.setdefault(run_key_of(run.data.tags), run)
         token = page.token
         if not token:
             return runs

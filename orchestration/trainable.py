@@ -43,8 +43,9 @@ EVALUATED_METRIC = "evaluated_step"
 # (orchestration.events.NoRetryAfterRefusal).
 NOT_RETRIED_METRIC = "not_retried"
 GPU_MEMORY_VARIABLE = "XLA_PYTHON_CLIENT_MEM_FRACTION"
-# The one key of a Tune trial's config (its search space): the trial key.
-TRIAL_KEY = "trial_key"
+# The one entry of a Tune trial's config (its search space): the key of the trial it trains. (Not
+# "trial_key": a run's MLflow tag was once called that.)
+TRIAL_PARAM = "trial"
 # The trial's checkpoint of all its runs, in its scratch directory beside the runs' directories.
 TRIAL_CHECKPOINT = "checkpoint"
 # In the result a preempted trial reports once its checkpoint is, before it exits (orchestration.events).
@@ -120,10 +121,10 @@ class TrialNames:
         self.extension = extension  # which extension of the sweep this Tune experiment runs (0: its first run)
 
     def trial_name(self, tune_trial) -> str:
-        return self.names[tune_trial.config[TRIAL_KEY]]
+        return self.names[tune_trial.config[TRIAL_PARAM]]
 
     def dirname(self, tune_trial) -> str:
-        key = tune_trial.config[TRIAL_KEY]
+        key = tune_trial.config[TRIAL_PARAM]
         return f"{self.names[key].replace('/', '_')}_{key[:8]}" + (f"_e{self.extension}" if self.extension else "")
 
 
@@ -263,7 +264,7 @@ def tune_metrics(step: int, runs: list[TrackedRun]) -> dict[str, float]:
 
 
 def run_trial(config: dict, runtime: TrialRuntime) -> None:
-    trial = runtime.trials[config[TRIAL_KEY]]
+    trial = runtime.trials[config[TRIAL_PARAM]]
     if not runtime.ray_logs:
         logging.getLogger("ray.train").setLevel(logging.WARNING)
     limit_gpu_memory(runtime.gpu_fraction)

@@ -90,7 +90,7 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
         "hiqc.method",
         "hiqc.env",
         "hiqc.seed",
-        "hiqc.trial_key",
+        "hiqc.run_key",
         "hiqc.variant",
         "hiqc.overrides",
         "hiqc.axis.lr",
@@ -101,7 +101,7 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
         "mlflow.source.name",
         "mlflow.source.git.commit",
     } <= set(raw.data.tags)
-    assert raw.data.tags["hiqc.trial_key"] == finished.key and "hiqc.failure" in client.get_run(failed.run_id).data.tags
+    assert raw.data.tags["hiqc.run_key"] == finished.key and "hiqc.failure" in client.get_run(failed.run_id).data.tags
     assert {
         "train/total_loss",
         "val/total_loss",
@@ -113,3 +113,18 @@ def test_runs_written_by_the_tracking_writer_read_back_through_the_dashboards_lo
     assert [(tag.key, tag.value) for tag in logged.tags] == [("mlflow.data.context", "train")]
     assert (logged.dataset.name, logged.dataset.source_type) == (POINTMAZE, "generated")
     assert client.get_experiment(experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
+
+
+def test_a_run_written_under_the_old_run_key_tag_is_found_by_its_key(tmp_path):
+    """Runs written before the run key's tag was renamed (`hiqc.trial_key`) are found again by their key:
+    a resumed or extended sweep attaches to them instead of training a second run."""
+    from orchestration.tracking import runs_of_key, sweep_runs
+
+    client = client_for(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment_id = experiment_id_for(client, "before")
+    old = client.create_run(experiment_id, tags={"hiqc.sweep": "before", "hiqc.trial_key": "k-old"})
+    new = client.create_run(experiment_id, tags={"hiqc.sweep": "before", "hiqc.run_key": "k-new"})
+    assert [run.info.run_id for run in runs_of_key(client, experiment_id, "k-old")] == [old.info.run_id]
+    assert [run.info.run_id for run in runs_of_key(client, experiment_id, "k-new")] == [new.info.run_id]
+    found = sweep_runs(client, experiment_id, "before")
+    assert {key: run.info.run_id for key, run in found.items()} == {"k-old": old.info.run_id, "k-new": new.info.run_id}

@@ -70,7 +70,7 @@ def test_a_sigtermed_trial_checkpoints_and_retries_from_where_it_stopped(tmp_pat
     output = log.read_text()
     store = f"sqlite:///{tmp_path / 'sweeps' / 'preempted' / 'mlflow' / 'mlflow.db'}"
     (run,) = runs_of(store, "preempted")
-    (resumed,) = resumed_steps(output, run.data.tags["hiqc.trial_key"])
+    (resumed,) = resumed_steps(output, run.data.tags["hiqc.run_key"])
     assert 2000 < resumed < 4000 and resumed % TRAINING["log_every"] == 0, output[-4000:]
     assert re.search(r"retried +\S+  after a preemption \(not counted as a failure\)", output), output[-4000:]
     assert not re.search(r"^\S+ failed ", output, re.MULTILINE)  # the event log's: no trial failed

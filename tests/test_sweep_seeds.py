@@ -95,7 +95,7 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
 
     import hiqc.train
     from orchestration.tracking import client_for, experiment_id_for
-    from orchestration.trainable import TRIAL_CHECKPOINT, TRIAL_KEY, TrialRuntime, run_trial
+    from orchestration.trainable import TRIAL_CHECKPOINT, TRIAL_PARAM, TrialRuntime, run_trial
 
     spec_path = write_spec(tmp_path, "grouped", environments=[POINTMAZE], seeds=[0, 1], seeds_per_trial=2)
     sweep = load_spec(spec_path)
@@ -138,7 +138,7 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     crashing = ScriptedTraining(steps=(500, 1000, 1500), diverges={}, crash_after=1000)
     monkeypatch.setattr(hiqc.train, "train_seeds", crashing)
     with pytest.raises(RuntimeError, match="the worker was lost"):
-        run_trial({TRIAL_KEY: trial.key}, runtime)
+        run_trial({TRIAL_PARAM: trial.key}, runtime)
     # Checkpoints are reported once their metrics are stored, a newer one in place of one still waiting (the
     # scripted steps come faster than the store writes), the last one when the trial errors: each report
     # holds both seeds' checkpoint.
@@ -154,7 +154,7 @@ def test_a_group_trial_keeps_each_seed_apart_through_a_retry_and_a_divergence(tm
     # The retry resumes both seeds from the step-1000 checkpoint; seed 1 then diverges alone at 1500.
     retry = ScriptedTraining(steps=(500, 1000, 1500, 2000), diverges={1: 1500})
     monkeypatch.setattr(hiqc.train, "train_seeds", retry)
-    run_trial({TRIAL_KEY: trial.key}, runtime)
+    run_trial({TRIAL_PARAM: trial.key}, runtime)
     assert retry.resumed_from == [1000, 1000]
     assert crashing.evaluation == retry.evaluation == (3, True)  # the runtime's evaluation settings reach train_seeds
     out = capsys.readouterr().out
