@@ -1,4 +1,4 @@
-"""Display names and the paper's order for methods and tasks.
+"""Display names and the paper's order for methods (the registry's) and tasks.
 
 The MLflow tags carry registry method names and OGBench dataset ids; tables and plots show the names the
 paper uses, in the paper's order. Anything not listed here keeps its raw name and sorts after the known
@@ -7,17 +7,9 @@ ones, so a new method or task still shows up.
 
 from __future__ import annotations
 
-METHOD_DISPLAY_NAMES: dict[str, str] = {
-    "gcbc": "GCBC",
-    "qc": "QC",
-    "hgcbc": "HGCBC",
-    "hgcbcac": "HGCBCAC",
-    "dqc": "DQC",
-    "crl": "CRL",
-    "gciql": "GCIQL",
-    "hiql": "HIQL",
-    "hiqc": "HiQC",
-}
+from hiqc.registry import METHODS
+
+METHOD_DISPLAY_NAMES: dict[str, str] = {name: method.paper_name for name, method in METHODS.items()}
 
 ENV_DISPLAY_NAMES: dict[str, str] = {
     "antmaze-large-navigate-v0": "antmaze-large",

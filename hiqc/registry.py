@@ -31,6 +31,7 @@ CHOSEN_BY_ARGUMENTS = {"method": "--method", "env": "--env"}
 
 @dataclasses.dataclass(frozen=True)
 class Method:
+    paper_name: str  # as the paper's tables and the reports write it
     agent: str  # "<module>.<class>" under hiqc/agents/
     domains: dict[str, dict[str, Any]]  # domain -> values of the paper's per-domain tables
     # The class of each other `hierarchy_reading` (decisions: HGCBC reading B), as `agent` names one.
@@ -96,25 +97,28 @@ HIQC_CHUNK_SIZE = by_domain(5, 2, 5, 5, 5, 5)
 HIQC_EXPECTILE = by_domain(0.5, 0.5, 0.5, 0.93, 0.9, 0.9)
 RAW_SUBGOALS = {"A": "hgcbc_raw.RawSubgoalHGCBC"}  # BC at both levels, toward raw subgoal states
 
+# In the order of the paper's tables, which the reports keep.
 METHODS: dict[str, Method] = {
-    "gcbc": Method("gcbc.GCBC", {}),
-    "crl": Method(
-        "crl.CRL",
-        per_domain(alpha=by_domain(0.03, 0.1, 0.1, 3.0, 3.0, 3.0)),
-    ),
-    "gciql": Method(
-        "gciql.GCIQL",
-        per_domain(alpha=by_domain(0.003, 0.3, 0.1, 1.0, 1.0, 1.0)),
-    ),
-    "hiql": Method(
-        "hiql.HIQL",
-        per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
-    ),
+    "gcbc": Method("GCBC", "gcbc.GCBC", {}),
     "qc": Method(
+        "QC",
         "qc.QC",
         per_domain(backup_quantile=BACKUP_QUANTILE, q_agg=Q_AGG),
     ),
+    "hgcbc": Method(
+        "HGCBC",
+        "hgcbc.HGCBC",
+        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
+    ),
+    "hgcbcac": Method(
+        "HGCBCAC",
+        "hgcbcac.HGCBCAC",
+        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
+        readings=RAW_SUBGOALS,
+    ),
     "dqc": Method(
+        "DQC",
         "dqc.DQC",
         per_domain(
             policy_horizon=by_domain(5, 5, 1, 5, 5, 5),
@@ -123,17 +127,23 @@ METHODS: dict[str, Method] = {
             q_agg=Q_AGG,
         ),
     ),
-    "hgcbc": Method(
-        "hgcbc.HGCBC",
-        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, high_expectile=HIQC_EXPECTILE),
-        readings=RAW_SUBGOALS,
+    "crl": Method(
+        "CRL",
+        "crl.CRL",
+        per_domain(alpha=by_domain(0.03, 0.1, 0.1, 3.0, 3.0, 3.0)),
     ),
-    "hgcbcac": Method(
-        "hgcbcac.HGCBCAC",
-        per_domain(subgoal_steps=HIQC_SUBGOAL_STEPS, chunk_size=HIQC_CHUNK_SIZE, high_expectile=HIQC_EXPECTILE),
-        readings=RAW_SUBGOALS,
+    "gciql": Method(
+        "GCIQL",
+        "gciql.GCIQL",
+        per_domain(alpha=by_domain(0.003, 0.3, 0.1, 1.0, 1.0, 1.0)),
+    ),
+    "hiql": Method(
+        "HIQL",
+        "hiql.HIQL",
+        per_domain(subgoal_steps=by_domain(25, 25, 100, 10, 10, 10)),
     ),
     "hiqc": Method(
+        "HiQC",
         "hiqc.HiQC",
         per_domain(
             subgoal_steps=HIQC_SUBGOAL_STEPS,

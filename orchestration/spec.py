@@ -68,7 +68,7 @@ class Environment(StrictModel):
         return self
 
 
-class Training(StrictModel):
+class TrainingSchedule(StrictModel):
     """Training length and bookkeeping; unset fields keep the registry's values."""
 
     steps: PositiveInt | None = None
@@ -179,7 +179,7 @@ class SweepSpec(StrictModel):
     overrides: dict[str, Any] = {}
     method_overrides: dict[str, dict[str, Any]] = {}
     grid: dict[str, list[Any]] = {}
-    training: Training = Training()
+    training: TrainingSchedule = TrainingSchedule()
     resources: Resources = Resources()
     max_concurrent_trials: PositiveInt | None = None
     max_failures: NonNegativeInt = 2  # retries of a trial that errored (a run that diverged is not retried)
