@@ -61,8 +61,8 @@ from bench.local_cluster import (
     wait_until,
 )
 from hiqc.schema import ATTEMPTS_TAG, FAILURE_TAG, RUN_KEY_TAG, STEPS_PER_SECOND_METRIC
-from orchestration.cluster import MlflowServer
 from orchestration.datasets import NODE_CACHE
+from orchestration.embedded_tracking import MlflowServer
 from orchestration.sweep import parse_spec
 from orchestration.tracking import git_commit
 

@@ -79,11 +79,11 @@ def storages(scratch: Path) -> dict:
     """(pyarrow filesystem, root path) of each storage compared."""
     from pyarrow import fs
 
-    from orchestration.storage import object_store
+    from orchestration.object_store import store_filesystem
 
     return {
         "local disk": (fs.LocalFileSystem(), str(scratch / "storage")),
-        "object store": (object_store(), f"{BUCKET}/storage"),
+        "object store": (store_filesystem(), f"{BUCKET}/storage"),
     }
 
 
@@ -138,7 +138,7 @@ def copy_into_cache(directory: Path, cache: Path) -> None:
 
 
 def dataset_rows(scratch: Path, rounds: int, skip_5m: bool) -> list[dict]:
-    from orchestration import datasets, storage
+    from orchestration import datasets, object_store
 
     rows = []
     for label, dataset_id, rows_count in DATASETS:
@@ -155,7 +155,7 @@ def dataset_rows(scratch: Path, rounds: int, skip_5m: bool) -> list[dict]:
         size = sum(path.stat().st_size for path in files)
         targets = {
             "local disk": scratch / "storage" / "data" / label.replace(" ", "-"),
-            "object store": storage.StoreLocation(f"s3://{BUCKET}/storage/data/{label.replace(' ', '-')}"),
+            "object store": object_store.StoreLocation(f"s3://{BUCKET}/storage/data/{label.replace(' ', '-')}"),
         }
         for name, location in targets.items():
             started = time.perf_counter()

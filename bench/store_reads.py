@@ -4,7 +4,7 @@ results cache).
 
 The stores hold dashboards.demo's synthetic study (every method on every task, the policy ablation and
 the sensitivity grids) with 4 and 16 seeds, 200 progress points per run and about one run in twelve left
-running, written through the sweep's embedded MLflow server (`orchestration.cluster.MlflowServer`).
+running, written through the sweep's embedded MLflow server (`orchestration.embedded_tracking.MlflowServer`).
 
 - load: `dashboards.fetch.load_runs` from the SQLite file, as `hiqc report` reads a sweep that has
   ended (results cache off);
@@ -51,9 +51,9 @@ def demo_of(seeds: int):
 def build_store(directory: Path, seeds: int) -> tuple[Path, float | None]:
     """The store of `seeds` seeds in `directory` (kept between invocations), and the seconds writing it took."""
     from dashboards.demo import write_demo_sweep
-    from orchestration.cluster import EMBEDDED_DATABASE, MlflowServer
+    from orchestration.embedded_tracking import DATABASE_FILE, MlflowServer
 
-    database, written = directory / EMBEDDED_DATABASE, directory / "written"
+    database, written = directory / DATABASE_FILE, directory / "written"
     if written.is_file():
         return database, None
     shutil.rmtree(directory, ignore_errors=True)
@@ -96,7 +96,7 @@ def status_reads(database: Path, url: str, with_statistics: bool) -> int:
 
     drop_statistics(database)
     if with_statistics:
-        give_planner_statistics(database)  # as orchestration.sweep_files.embedded_read_uri does
+        give_planner_statistics(database)  # as orchestration.embedded_tracking.EmbeddedTracking.read_uri does
     client = client_for(url)
     experiment = client.get_experiment_by_name(EXPERIMENT)
     runs = sweep_runs(client, experiment.experiment_id, EXPERIMENT)
@@ -113,7 +113,7 @@ def timed(function, *args) -> tuple[float, object]:
 
 
 def measure_size(database: Path, rounds: int) -> dict:
-    from orchestration.cluster import MlflowServer
+    from orchestration.embedded_tracking import MlflowServer
 
     paths = ("load without", "load with", "status without", "status with")
     times: dict[str, list[float]] = {name: [] for name in paths}

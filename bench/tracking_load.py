@@ -246,7 +246,7 @@ def main() -> None:
             **measure(args.tracking_uri, args.writers, args.period, args.seconds, args.phase),
         }
     else:
-        from orchestration.cluster import MlflowServer
+        from orchestration.embedded_tracking import MlflowServer
 
         with tempfile.TemporaryDirectory() as directory:
             server = MlflowServer(Path(directory))

@@ -18,8 +18,9 @@ from hiqc.errors import HiqcError, fail
 
 PAPER = "paper"
 
-if TYPE_CHECKING:  # the aggregation pulls in scipy: imported only when a command runs
+if TYPE_CHECKING:  # imported only when a command runs (the aggregation pulls in scipy)
     from dashboards.aggregate import StepSelection
+    from orchestration.embedded_tracking import EmbeddedTracking
 
 
 def parse_step(text: str) -> "StepSelection":
@@ -96,7 +97,7 @@ def run_report(args: argparse.Namespace) -> int:
 
     if args.force and args.export is None:
         fail("--force replaces an --export directory; give --export DIR with it")
-    experiment, tracking_uri, sweep, cache_dir = runs_source(args)
+    experiment, tracking_uri, sweep, cache_dir, embedded = runs_source(args)
     out_dir = args.out or Path("reports") / _safe_name(args.name or experiment)
     report = generate_report(
         experiment,
@@ -108,6 +109,7 @@ def run_report(args: argparse.Namespace) -> int:
         cache_dir=cache_dir,
         export=args.export,
         force=args.force,
+        embedded=embedded,
     )
     main_table, n_variants = report.main, len(report.table.columns) - len(report.main.columns)
     print(
@@ -180,27 +182,31 @@ def run_sweep_comparison(args: argparse.Namespace) -> int:
     return 1 if dropped else 0
 
 
-def runs_source(args: argparse.Namespace) -> tuple[str, str | None, str | None, Path | None]:
-    """(experiment, tracking URI, sweep filter, results cache folder) of the command: the sweep NAME's,
-    from its record under --storage (its embedded server while it runs, else its SQLite file; the cache
-    in its directory), or --experiment's (the cache folder: None, for the default)."""
+def runs_source(
+    args: argparse.Namespace,
+) -> tuple[str, str | None, str | None, Path | None, EmbeddedTracking | None]:
+    """(experiment, tracking URI, sweep filter, results cache folder, embedded tracking) of the command, as
+    `load_runs` takes them: the sweep NAME's, from its record under --storage (its tracking server, else
+    its embedded tracking; the cache in its directory when that is on this machine), or --experiment's
+    (the cache folder: None, for the default)."""
     if args.name is None:
         if args.experiment is None:
             fail(
                 "give the sweep's NAME (found under --storage), or --experiment (with --tracking-uri) for runs "
                 "tracked elsewhere"
             )
-        return args.experiment, args.tracking_uri, args.sweep, None
+        return args.experiment, args.tracking_uri, args.sweep, None, None
     from orchestration.cli import checked_storage
-    from orchestration.sweep_files import RESULTS_CACHE_DIR, find_sweep, status_store_uri
+    from orchestration.sweep_files import RESULTS_CACHE_DIR, answering_tracking_uri_of, embedded_tracking_of, find_sweep
 
     # The storage as given: a Path would turn s3://BUCKET/PREFIX into s3:/BUCKET/PREFIX.
     record = find_sweep(args.name, checked_storage(args.storage))
-    uri = status_store_uri(record, args.tracking_uri)
-    if uri is None:
+    uri = answering_tracking_uri_of(record, args.tracking_uri)
+    embedded = None if uri else embedded_tracking_of(record)
+    if uri is None and (embedded is None or not embedded.recorded()):
         fail(f"sweep {args.name!r} has recorded no run yet (nothing in {record.directory})")
-    cache_dir = record.directory / RESULTS_CACHE_DIR if isinstance(record.directory, Path) else None
-    return args.experiment or record.experiment, uri, args.sweep or record.name, cache_dir
+    cache_dir = record.storage.local_directory(record.directory / RESULTS_CACHE_DIR)
+    return args.experiment or record.experiment, uri, args.sweep or record.name, cache_dir, embedded
 
 
 def _add_source_arguments(parser: argparse.ArgumentParser, positional: bool = True) -> None:

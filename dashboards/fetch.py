@@ -39,10 +39,8 @@ from hiqc.schema import (
     VERSIONS_TAG,
     axes_of_tags,
 )
+from orchestration.embedded_tracking import EmbeddedTracking, served_artifact
 from orchestration.store_reads import give_planner_statistics, last_points
-
-# Where a sweep's embedded MLflow server keeps proxied artifacts: beside its SQLite file.
-SERVED_ARTIFACTS_DIR = "artifacts"
 
 RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
@@ -93,37 +91,50 @@ class SweepRuns:
 
 
 def load_runs(
-    experiment: str, tracking_uri: str | None = None, sweep: str | None = None, cache_dir: Path | None = None
+    experiment: str,
+    tracking_uri: str | None = None,
+    sweep: str | None = None,
+    cache_dir: Path | None = None,
+    embedded: EmbeddedTracking | None = None,
 ) -> SweepRuns:
     """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given), its
-    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`).
+    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`), from
+    `tracking_uri`, or from a sweep's `embedded` tracking: through its server while one answers, else from
+    its SQLite file (`EmbeddedTracking.read`).
 
     Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
     has no runs, or two runs claim the same method, env, seed and variant.
     """
-    uri = tracking_uri or _default_tracking_uri()
-    _check_reachable(uri)
-    from mlflow import MlflowClient  # after the check: importing MLflow takes seconds
-    from mlflow.exceptions import MlflowException
+    uri = None if embedded else tracking_uri or _default_tracking_uri()
+    if uri is not None:
+        _check_reachable(uri)
+    from mlflow.exceptions import MlflowException  # after the check: importing MLflow takes seconds
     from sqlalchemy.exc import SQLAlchemyError
 
     try:
-        client = MlflowClient(tracking_uri=uri)
-        found = client.get_experiment_by_name(experiment)
-        if found is None:
-            fail(f"no MLflow experiment named {experiment!r} at {uri}")
-        raw_runs = list(_search_all_runs(client, found.experiment_id, sweep))
-        records, untagged = _parse_runs(raw_runs)
-        if not records:
-            where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
-            fail(f"no hiqc runs in {where} at {uri}")
-        _check_one_run_each(records)
-        cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
-        records = _with_histories(client, records, cache)
-        cache.save()
-        specs, spec_problems = _load_specs(client, records, uri)
+        if embedded is not None:
+            return embedded.read(lambda read_uri: _read_runs(experiment, read_uri, sweep, cache_dir))[1]
+        return _read_runs(experiment, uri, sweep, cache_dir)
     except (MlflowException, SQLAlchemyError) as err:
-        fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
+        fail(f"MLflow at {uri or embedded.file_uri} failed: {_first_sentence(str(err))}")
+
+
+def _read_runs(experiment: str, uri: str, sweep: str | None, cache_dir: Path | None) -> SweepRuns:
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        fail(f"no MLflow experiment named {experiment!r} at {uri}")
+    records, untagged = _parse_runs(list(_search_all_runs(client, found.experiment_id, sweep)))
+    if not records:
+        where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
+        fail(f"no hiqc runs in {where} at {uri}")
+    _check_one_run_each(records)
+    cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
+    records = _with_histories(client, records, cache)
+    cache.save()
+    specs, spec_problems = _load_specs(client, records, uri)
     return SweepRuns(
         experiment_name=experiment,
         experiment_id=found.experiment_id,
@@ -163,14 +174,11 @@ def sqlite_database_path(uri: str) -> Path | None:
 
 
 def _served_artifact(client, run_id: str, uri: str, name: str) -> Path | None:
-    """The file of a proxied (`mlflow-artifacts:`) artifact in the artifact directory beside an SQLite
-    store, when the store is read without its server; None otherwise."""
+    """The file of a proxied artifact when an SQLite store is read without its server, as the embedded
+    server keeps them (`orchestration.embedded_tracking.served_artifact`); None otherwise."""
     database = sqlite_database_path(uri)
-    artifact_uri = urlparse(client.get_run(run_id).info.artifact_uri) if database else None
-    if artifact_uri is None or artifact_uri.scheme != "mlflow-artifacts":
-        return None
-    path = database.parent / SERVED_ARTIFACTS_DIR / artifact_uri.path.lstrip("/") / name
-    return path if path.is_file() else None
+    path = served_artifact(database, client.get_run(run_id).info.artifact_uri, name) if database else None
+    return path if path is not None and path.is_file() else None
 
 
 def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:

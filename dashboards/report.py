@@ -51,6 +51,7 @@ from dashboards.plots import (
 from dashboards.report_html import report_page
 from dashboards.suite_metrics import SuiteSummary, summarize
 from dashboards.tables import cells_csv, to_csv, to_latex, to_markdown
+from orchestration.embedded_tracking import EmbeddedTracking
 
 REPORT_FILE = "report.html"
 PLOTS_DIR = "plots"
@@ -80,13 +81,15 @@ def generate_report(
     cache_dir: Path | None = None,
     export: Path | None = None,
     force: bool = False,
+    embedded: EmbeddedTracking | None = None,
 ) -> Report:
-    """Read the sweep from MLflow (through the results cache in `cache_dir`, see `load_runs`) and write
+    """Read the sweep from MLflow (`tracking_uri`, or a sweep's `embedded` tracking, through the results
+    cache in `cache_dir`: see `load_runs`) and write
     the report into `out_dir`, and its raw data into `export` if given (see `dashboards.export`; `force`
     replaces an export directory that holds something). Raises HiqcError on bad input."""
     if export is not None:
         check_export_directory(export, force)
-    runs = load_runs(experiment, tracking_uri, sweep, cache_dir)
+    runs = load_runs(experiment, tracking_uri, sweep, cache_dir, embedded)
     return write_report(runs, out_dir, step, n_resamples, bootstrap_seed, against_paper, export, force)
 
 

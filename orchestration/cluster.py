@@ -1,5 +1,5 @@
-"""The running parts a sweep talks to: Ray (a local instance or an existing cluster), the embedded MLflow
-tracking server, and Ray Jobs for submitted sweeps.
+"""The running parts a sweep talks to: Ray (a local instance or an existing cluster) and Ray Jobs for
+submitted sweeps (the embedded MLflow tracking server is `orchestration.embedded_tracking`).
 
 What listens where (Ray 2.61, measured with `ss -ltnp`; docs/tracking.md has the table):
 
@@ -21,35 +21,17 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import socket
-import subprocess
-import sys
-import time
-import urllib.request
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import urlsplit
 
 from hiqc.errors import fail
-from orchestration import lifeline
 
 LOOPBACK = "127.0.0.1"
 AUTH_MODE_ENV = "RAY_AUTH_MODE"
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-MLFLOW_START_TIMEOUT_S = 180.0
-# The embedded tracking server's files in its directory: its SQLite store and its proxied artifacts.
-EMBEDDED_DATABASE = "mlflow.db"
-EMBEDDED_ARTIFACTS = "artifacts"
-# A metric write holds two of the store's connections at once (the run's, and its metrics' own session).
-# With SQLAlchemy's default pool of 15, about 15 writes in flight each hold one and wait for a second until
-# the pool times them out. SQLite connections cost only a file handle: one per session, no pool.
-EMBEDDED_POOL = {"MLFLOW_SQLALCHEMYSTORE_POOLCLASS": "NullPool"}
-# The most trials at once that the embedded server (one process over SQLite) was measured keeping up with,
-# each logging every half second (bench/tracking_load.py; figures in docs/reliability.md). Past it, a sweep
-# should track to `hiqc tracking serve` on PostgreSQL.
-EMBEDDED_TRIALS_MEASURED = 64
 
 
 def check_ray_address(address: str, option: str) -> str:
@@ -185,102 +167,6 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind((LOOPBACK, 0))
         return sock.getsockname()[1]
-
-
-class MlflowServer:
-    """An MLflow tracking server over an SQLite file: the one writer to it, which every trial process
-    talks to over HTTP. It runs under `orchestration.lifeline`, so it ends with the process that started
-    it, however that ends, and in its own session: a Ctrl-C to the sweep reaches only the driver, which
-    still needs the server to record the runs as KILLED."""
-
-    def __init__(self, directory: Path):
-        self.directory = directory
-        self.database = directory / EMBEDDED_DATABASE
-        self.artifacts = directory / EMBEDDED_ARTIFACTS
-        self.port = free_port()
-        self.url = f"http://{LOOPBACK}:{self.port}"
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        """Start the server without waiting for it (see `wait_until_ready`)."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        log = (self.directory / "server.log").open("ab")
-        command = [
-            sys.executable,
-            "-m",
-            "orchestration.lifeline",
-            sys.executable,
-            "-m",
-            "mlflow",
-            "server",
-            "--backend-store-uri",
-            f"sqlite:///{self.database}",
-            "--artifacts-destination",
-            str(self.artifacts),
-            "--host",
-            LOOPBACK,
-            "--port",
-            str(self.port),
-            # SQLite takes one writer.
-            "--workers",
-            "1",
-        ]
-        # The server's background job runner serves MLflow's GenAI features, which a sweep does not use.
-        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **EMBEDDED_POOL}
-        self.process = subprocess.Popen(
-            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=env, start_new_session=True
-        )
-        log.close()
-
-    def wait_until_ready(self) -> None:
-        deadline = time.monotonic() + MLFLOW_START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                fail(
-                    f"the MLflow server exited with status {self.process.returncode}; "
-                    f"see {self.directory / 'server.log'}"
-                )
-            if server_answers(self.url):
-                return
-            time.sleep(0.5)
-        self.stop()
-        fail(
-            f"the MLflow server did not answer within {MLFLOW_START_TIMEOUT_S:.0f} s; "
-            f"see {self.directory / 'server.log'}"
-        )
-
-    def stop(self) -> None:
-        if self.process is None or self.process.poll() is not None:
-            return
-        self.process.stdin.close()  # the lifeline: the server's process group is stopped
-        try:
-            self.process.wait(lifeline.STOP_TIMEOUT_S + 5)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.process.pid, signal.SIGKILL)
-            self.process.wait()
-
-
-def server_answers(url: str) -> bool:
-    """Whether an MLflow server answers its health check at `url`."""
-    try:
-        with urllib.request.urlopen(f"{url}/health", timeout=5) as response:
-            return response.status == 200
-    except OSError:
-        return False
-
-
-def browse_command(directory: Path) -> str:
-    """The command that serves an embedded sweep's results after the sweep has ended."""
-    return (
-        f"mlflow server --backend-store-uri sqlite:///{directory / EMBEDDED_DATABASE} "
-        f"--artifacts-destination {directory / EMBEDDED_ARTIFACTS} --host {LOOPBACK} --port 5000"
-    )
-
-
-def experiment_page(server: str, experiment_id: str) -> str:
-    """The MLflow UI's page of an experiment's training runs. The UI opens in its GenAI mode unless the
-    address asks for the machine-learning one (its choice is then kept in the browser)."""
-    return f"{server}/#/experiments/{experiment_id}?workflowType=machine_learning"
 
 
 def job_client(address: str):

@@ -27,8 +27,9 @@ from typing import Any
 
 from hiqc.errors import HiqcError, fail
 from hiqc.schema import DATASET_CONTEXT, DATASET_CONTEXT_TAG, DATASET_DIGEST_LENGTH
+from orchestration.object_store import StoreLocation
 from orchestration.spec import Environment
-from orchestration.storage import StoreLocation, is_object_store, write_text_atomically
+from orchestration.storage import storage_for
 from orchestration.sweep import Sweep, generation_size
 
 CHECKSUMS_FILE = "checksums.json"
@@ -67,7 +68,7 @@ def prepare(sweep: Sweep, workers: int) -> None:
             continue
         with tempfile.TemporaryDirectory(prefix="hiqc-generated-") as scratch:
             # In directory storage the files are generated in place (a rerun keeps files already there).
-            directory = location if isinstance(location, Path) else Path(scratch)
+            directory = sweep.storage.local_directory(location) or Path(scratch)
             files = list(dataset_paths(env.id, directory))
             if not all(path.is_file() for path in files):
                 episodes, episode_steps = generation_size(env)
@@ -88,18 +89,12 @@ def publish(files: list[Path], location: Path | StoreLocation) -> None:
     """The local `files` in `location`, with their checksums written last."""
     from hiqc.data.cache import sha256_of
 
+    storage = storage_for(location)
     checksums = {}
     for path in files:
         checksums[path.name] = sha256_of(path)
-        target = location / path.name
-        if isinstance(location, StoreLocation):
-            target.upload(path)
-        elif target != path:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            partial = target.with_name(f".{target.name}.part")
-            shutil.copyfile(path, partial)
-            partial.replace(target)
-    write_text_atomically(location / CHECKSUMS_FILE, json.dumps(checksums, indent=2, sort_keys=True) + "\n")
+        storage.put_file(path, location / path.name)
+    storage.write_text(location / CHECKSUMS_FILE, json.dumps(checksums, indent=2, sort_keys=True) + "\n")
 
 
 def checksums(sweep: Sweep, env: Environment) -> tuple[str, dict[str, str]]:
@@ -124,11 +119,12 @@ def on_this_node(dataset_dir: str | None) -> str | None:
     """The trial's `dataset_dir` as this node reads it: a dataset in an object store is fetched into the
     node's cache (once per node, checked against its checksums); anything else is read where it is.
     A dataset that cannot be fetched is a one-line error naming it."""
-    if dataset_dir is None or not is_object_store(dataset_dir):
+    storage = storage_for(dataset_dir) if dataset_dir is not None else None
+    if storage is None or storage.nodes_must_see:  # a directory every node sees is read where it is
         return dataset_dir
     from hiqc.data.cache import fetch_verified
 
-    location = StoreLocation(dataset_dir)
+    location = storage.root
     local = node_cache_for(location)
     try:
         checksums = json.loads((location / CHECKSUMS_FILE).read_text())

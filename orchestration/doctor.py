@@ -37,27 +37,9 @@ def dataset_caches() -> dict[str, Path]:
 def storage_check(storage: str, marker: str | None) -> Check:
     """The storage reachable and writable from this node; with `marker` (a file the driver wrote in a
     directory storage), that this node sees the driver's directory, not a directory of its own there."""
-    from orchestration.storage import StoreLocation, check_reachable, storage_root
+    from orchestration.storage import storage_for
 
-    root = storage_root(storage)
-
-    def probe() -> str:
-        if isinstance(root, StoreLocation):
-            check_reachable(root, write=True)
-            return "answers and takes writes"
-        if marker is not None and not Path(marker).is_file():
-            fail(
-                f"this node does not see the directory {root} that the driver's machine writes (a file written there "
-                f"is not here); give storage an object-store URI s3://BUCKET/PREFIX, or a shared filesystem mounted "
-                f"at the same path on every node"
-            )
-        from hiqc.data.cache import unwritable_reason
-
-        if (reason := unwritable_reason(root)) is not None:
-            fail(f"cannot create or write {root} ({reason}); give storage a writable directory")
-        return "writable" + (", the directory the driver writes" if marker else "")
-
-    return checked(f"storage {storage}", probe)
+    return checked(f"storage {storage}", lambda: storage_for(storage).check_from_node(marker))
 
 
 def tracking_check(uri: str) -> Check:
@@ -101,15 +83,15 @@ def check_address_answers(address: str) -> None:
 def storage_marker(storage: str | None):
     """For a directory storage, a marker file written there from this machine (its path), else None."""
     from orchestration import cluster
-    from orchestration.storage import storage_root
+    from orchestration.storage import storage_for
 
-    root = storage_root(storage) if storage is not None else None
-    if not isinstance(root, Path):
+    found = storage_for(storage) if storage is not None else None
+    if found is None or not found.nodes_must_see:
         yield None
         return
     with contextlib.ExitStack() as stack:
         try:
-            marker = str(stack.enter_context(cluster.marker_in(root)))
+            marker = str(stack.enter_context(cluster.marker_in(found.root)))
         except OSError:  # this machine cannot write it: each node's storage check says why, for that node
             marker = None
         yield marker

@@ -13,17 +13,15 @@ import signal
 from collections.abc import Iterator
 from pathlib import Path
 
-from hiqc.data.cache import unwritable_reason
 from hiqc.errors import fail
 from orchestration import cluster, datasets
+from orchestration.embedded_tracking import EmbeddedTracking, MlflowServer
 from orchestration.identity import sweep_identities
 from orchestration.reuse import check_identities, follow_the_spec, stores_in_reach, take_finished
 from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
-from orchestration.storage import StoreLocation, check_reachable, driver_lock_path
 from orchestration.sweep import Sweep, Trial
 from orchestration.sweep_files import (
     LOCK_FILE,
-    MLFLOW_DIR,
     RECORD_FILE,
     SPEC_FILE,
     TUNE_DIR,
@@ -35,6 +33,7 @@ from orchestration.sweep_files import (
 from orchestration.tracking import (
     client_for,
     experiment_id_for,
+    experiment_page,
     git_commit,
     redact_uri,
     settle_runs,
@@ -53,35 +52,24 @@ GENERATION_WORKERS = max(1, min(os.cpu_count() or 1, 8))
 
 
 def check_storage(sweep: Sweep, tracking_uri: str | None) -> None:
-    """Before anything starts: a directory storage's sweep directory can be created and written; an
-    object store answers and takes writes, and its sweep tracks to a server every machine reaches (an
-    SQLite file on the driver would not be, and could not be read by `hiqc sweep status` from another
-    machine)."""
-    if isinstance(sweep.directory, StoreLocation):
-        check_reachable(sweep.directory.parent, write=True)
-        if not tracking_uri_of(sweep, tracking_uri):
-            fail(
-                f"storage: a sweep in an object store ({sweep.directory.parent}) tracks to an MLflow server that "
-                f"every node reaches; start one with `hiqc tracking serve` and set mlflow.tracking_uri (or "
-                f"--tracking-uri)"
-            )
-        return
-    if (reason := unwritable_reason(sweep.directory)) is not None:
+    """Before anything starts: the sweep's storage takes its writes, and a sweep whose storage allows no
+    embedded tracking (an object store) tracks to a server every machine reaches."""
+    sweep.storage.check_writable(sweep.directory)
+    if not sweep.storage.embedded_tracking_allowed and not tracking_uri_of(sweep, tracking_uri):
         fail(
-            f"storage: cannot create or write the sweep directory {sweep.directory} ({reason}); "
-            f"set storage (or --storage) to a writable directory"
+            f"storage: a sweep in an object store ({sweep.storage}) tracks to an MLflow server that every node "
+            f"reaches; start one with `hiqc tracking serve` and set mlflow.tracking_uri (or --tracking-uri)"
         )
 
 
 @contextlib.contextmanager
-def tracking_server(sweep: Sweep, uri: str | None) -> Iterator[tuple[str, cluster.MlflowServer | None]]:
-    """The URI the trials log to: `uri`, or an embedded server over the sweep's SQLite file, started here and
-    stopped on leaving. Started before Ray connects and waited for after, so the two start together."""
+def tracking_server(embedded: EmbeddedTracking | None, uri: str | None) -> Iterator[tuple[str, MlflowServer | None]]:
+    """The URI the trials log to: `uri`, or the sweep's embedded server, started here and stopped on leaving.
+    Started before Ray connects and waited for after, so the two start together."""
     if uri:
         yield uri, None
         return
-    server = cluster.MlflowServer(sweep.directory / MLFLOW_DIR)
-    server.start()
+    server = embedded.start()
     try:
         yield server.url, server
     finally:
@@ -106,7 +94,7 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
         {"cpu": resources.cpu, "gpu": resources.gpu, **resources.custom},
     )
     trainable = preemptible(trial_function, sweep.spec.preemption_grace_s)
-    storage_path, filesystem = tune_storage(sweep)
+    storage_path, filesystem = sweep.storage.tune_storage(sweep.directory)
     experiment = f"{storage_path}/{TUNE_DIR}"
     if mode not in ("run", "extend") and tune.Tuner.can_restore(experiment, storage_filesystem=filesystem):
         # Finished trials are kept, unfinished ones continue from their last checkpoints, and trials that
@@ -146,9 +134,10 @@ def make_tuner(sweep: Sweep, runtime: TrialRuntime, mode: str, verbose: bool, tr
 
 
 @contextlib.contextmanager
-def deleted_checkpoints_stood_in(experiment: Path) -> Iterator[None]:
+def deleted_checkpoints_stood_in(experiment: Path | None) -> Iterator[None]:
     """While a restored Tune experiment runs: an empty directory in place of each checkpoint that is gone
-    below a trial's newest one, removed again after (if Tune has not removed it itself).
+    below a trial's newest one, removed again after (if Tune has not removed it itself). `experiment` is
+    its directory on this machine; in an object store (None), which has no directories, none stand in.
 
     Why: Tune saves its experiment state (each trial's list of checkpoints) every few seconds, and deletes
     a trial's oldest checkpoint when a new one comes; a driver killed in between leaves a state that
@@ -158,7 +147,8 @@ def deleted_checkpoints_stood_in(experiment: Path) -> Iterator[None]:
     itself is right). With a stand-in there, that deletion simply succeeds.
     """
     stand_ins = []
-    for trial_dir in (path for path in experiment.iterdir() if path.is_dir()) if experiment.is_dir() else ():
+    trial_dirs = [path for path in experiment.iterdir() if path.is_dir()] if experiment and experiment.is_dir() else []
+    for trial_dir in trial_dirs:
         indices = {int(path.name.rsplit("_", 1)[1]) for path in trial_dir.glob("checkpoint_[0-9]*")}
         for index in sorted(set(range(max(indices, default=0))) - indices):
             stand_in = trial_dir / f"checkpoint_{index:06d}"
@@ -172,20 +162,10 @@ def deleted_checkpoints_stood_in(experiment: Path) -> Iterator[None]:
                 stand_in.rmdir()
 
 
-def tune_storage(sweep: Sweep):
-    """Tune's (storage_path, storage_filesystem) for the sweep: its directory, or its object-store path
-    with the store's filesystem (whose endpoint every trial then uses)."""
-    from orchestration.storage import tune_object_store
-
-    if isinstance(sweep.directory, StoreLocation):
-        return sweep.directory.path, tune_object_store()
-    return str(sweep.directory), None
-
-
 def check_mode(sweep: Sweep, mode: str) -> None:
     from ray import tune
 
-    storage_path, filesystem = tune_storage(sweep)
+    storage_path, filesystem = sweep.storage.tune_storage(sweep.directory)
     ran = (sweep.directory / RECORD_FILE).is_file() or tune.Tuner.can_restore(
         f"{storage_path}/{TUNE_DIR}", storage_filesystem=filesystem
     )
@@ -215,7 +195,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
 def driver_lock(sweep: Sweep) -> Iterator[None]:
     """Held by the one driver of a sweep: two drivers would run the same trials at once and log the
     same steps twice. The lock goes with its process, however that ends."""
-    path = driver_lock_path(sweep.directory, LOCK_FILE)
+    path = sweep.storage.driver_lock_path(sweep.directory, LOCK_FILE)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a+") as lock:
         try:
@@ -263,14 +243,15 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
     if (warning := embedded_tracking_warning(sweep, uri)) is not None:
         print(warning, flush=True)
     commit = commit or git_commit(cluster.PROJECT_ROOT)
+    embedded = sweep.storage.embedded_tracking(sweep.directory)
     with (
-        tracking_server(sweep, uri) as (trial_uri, server),
+        tracking_server(embedded, uri) as (trial_uri, server),
         cluster.ray_connection(address) as ray_where,
         sigterm_as_interrupt(),
     ):
         print(f"running on {ray_where}", flush=True)
         cluster.check_trial_fits(sweep.spec.resources.cpu, sweep.spec.resources.gpu)
-        if isinstance(sweep.directory, Path):
+        if sweep.storage.nodes_must_see:
             cluster.check_nodes_see(sweep.directory)
         datasets.prepare(sweep, GENERATION_WORKERS)
         sweep.directory.mkdir(parents=True, exist_ok=True)
@@ -279,7 +260,8 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
             server.wait_until_ready()
         extensions = extensions_of(sweep) + (mode == "extend")
         write_json(
-            sweep.directory / RECORD_FILE,
+            sweep,
+            RECORD_FILE,
             {
                 "extensions": extensions,
                 "name": sweep.name,
@@ -314,12 +296,7 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
         )
         errors: dict[str, str] = {}
         try:
-            stand_ins = (
-                deleted_checkpoints_stood_in(sweep.directory / TUNE_DIR)
-                if isinstance(sweep.directory, Path)
-                else contextlib.nullcontext()
-            )
-            with stand_ins:
+            with deleted_checkpoints_stood_in(sweep.storage.local_directory(sweep.directory / TUNE_DIR)):
                 tuner = make_tuner(sweep, runtime, mode, verbose, trials_to_train(sweep, client, experiment_id))
                 results = tuner.fit() if tuner else []
             # A trial that errored for good fails all its runs.
@@ -335,11 +312,11 @@ def drive(sweep: Sweep, mode: str, address: str | None, uri: str | None, commit:
     print_states(sweep, states)
     if server:
         print(
-            f"browse the results: {cluster.browse_command(server.directory)}  (then open "
-            f"{cluster.experiment_page(f'http://{cluster.LOOPBACK}:5000', experiment_id)})"
+            f"browse the results: {embedded.browse_command()}  (then open "
+            f"{experiment_page(f'http://{cluster.LOOPBACK}:5000', experiment_id)})"
         )
     else:
-        print(f"browse the results: {cluster.experiment_page(redact_uri(trial_uri), experiment_id)}")
+        print(f"browse the results: {experiment_page(redact_uri(trial_uri), experiment_id)}")
     if any(state != "finished" for state, _ in states.values()):
         print(
             f"not every run finished: `hiqc sweep status {sweep.name} --storage {sweep.directory.parent}`; "

@@ -14,14 +14,13 @@ import argparse
 import os
 import shlex
 import sys
-from pathlib import Path
 
 from hiqc.errors import HiqcError, fail
 from orchestration import cluster
 from orchestration.driver import check_storage, run_sweep
 from orchestration.spec import has_credentials
 from orchestration.status import counted
-from orchestration.storage import is_object_store
+from orchestration.storage import depends_on_working_directory
 from orchestration.sweep import Sweep, parse_spec
 from orchestration.sweep_files import JOB_FILE, SPEC_FILE, write_json
 from orchestration.tracking import git_commit
@@ -37,7 +36,7 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
             "set MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD in the cluster's environment instead"
         )
     storage = sweep.spec.storage
-    if not (is_object_store(storage) or storage.startswith("~") or Path(storage).is_absolute()):
+    if depends_on_working_directory(storage):
         fail(
             f"storage: {storage!r} is relative, and a job's working directory is a temporary copy of the project; "
             f"use an absolute path or one under ~ (the head node's home)"
@@ -57,7 +56,7 @@ def submit_sweep(sweep: Sweep, address: str, tracking_uri: str | None) -> int:
     )
     sweep.directory.mkdir(parents=True, exist_ok=True)
     (sweep.directory / SPEC_FILE).write_text(sweep.text)
-    write_json(sweep.directory / JOB_FILE, {"job_id": job_id, "address": address})
+    write_json(sweep, JOB_FILE, {"job_id": job_id, "address": address})
     print(job_id)
     print(
         f"submitted sweep {sweep.name} ({counted(len(sweep.trials), 'trial')}, {counted(len(sweep.runs), 'run')}) "

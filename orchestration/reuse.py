@@ -26,12 +26,9 @@ from hiqc.schema import (
     SWEEP_TAG,
     VERSIONS_TAG,
 )
-from orchestration import cluster
+from orchestration.embedded_tracking import QUICK_REQUESTS
 from orchestration.identity import Identity
-from orchestration.status import QUICK_REQUESTS
-from orchestration.storage import StoreLocation
 from orchestration.sweep import RunSpec, Sweep
-from orchestration.sweep_files import MLFLOW_DIR
 from orchestration.tracking import (
     PARAMS_PER_BATCH,
     RUNS_PAGE_SIZE,
@@ -78,13 +75,10 @@ class Source:
 
 def stores_in_reach(sweep: Sweep, tracking_uri: str | None) -> list[str]:
     """Where a sweep looks for runs to take: its tracking server, or (with the embedded default) the SQLite
-    file of every sweep under its storage root, its own included."""
+    file of every sweep under its storage, its own included."""
     if tracking_uri:
         return [tracking_uri]
-    root = sweep.directory.parent
-    if isinstance(root, StoreLocation):  # such a sweep tracks to a server
-        return []
-    return [f"sqlite:///{path}" for path in sorted(root.glob(f"*/{MLFLOW_DIR}/{cluster.EMBEDDED_DATABASE}"))]
+    return [tracking.file_uri for tracking in sweep.storage.embedded_stores()]
 
 
 def finished_runs(uri: str) -> Iterator[Any]:

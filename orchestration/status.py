@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
-from hiqc.environ import environment
 from hiqc.errors import HiqcError
 from hiqc.schema import DIVERGED_PREFIX, EVAL_OVERALL_METRIC, FAILURE_TAG, PREEMPTIONS_TAG, REUSED_FROM_TAG
 from orchestration import cluster
+from orchestration.embedded_tracking import TRIALS_MEASURED
 from orchestration.progress import (
     Progress,
     clock_text,
@@ -21,25 +20,14 @@ from orchestration.progress import (
     retries,
     run_progress,
 )
-from orchestration.storage import StoreLocation, driver_lock_path
 from orchestration.sweep import Sweep
-from orchestration.sweep_files import (
-    JOB_FILE,
-    LOCK_FILE,
-    MLFLOW_DIR,
-    answering_tracking_uri_of,
-    embedded_read_uri,
-    embedded_store_uri,
-    read_json,
-)
+from orchestration.sweep_files import JOB_FILE, LOCK_FILE, read_json, read_runs
 from orchestration.tracking import client_for, redact_uri, sweep_runs
 
 # How a run's MLflow status and failure tag read as its state, in the order states are listed.
 STATES = ("finished", "running", "pending", "failed", "diverged", "killed", "interrupted")
 # Shown in the summary even at zero.
 ALWAYS_COUNTED = ("finished", "running", "pending", "failed")
-# MLflow's client settings for the embedded server on this machine (its defaults retry for minutes).
-QUICK_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_TIMEOUT": "30"}
 # A run still RUNNING in MLflow whose sweep no driver runs (it was killed, or its machine went down).
 INTERRUPTED = "interrupted"
 
@@ -152,11 +140,11 @@ def embedded_tracking_warning(sweep: Sweep, tracking_uri: str | None) -> str | N
     if tracking_uri:
         return None
     at_once = min(sweep.spec.max_concurrent_trials or len(sweep.trials), len(sweep.trials))
-    if at_once <= cluster.EMBEDDED_TRIALS_MEASURED:
+    if at_once <= TRIALS_MEASURED:
         return None
     return (
         f"warning: max_concurrent_trials: up to {at_once} trials at once, more than the "
-        f"{cluster.EMBEDDED_TRIALS_MEASURED} the embedded tracking server (SQLite) was measured with; above it "
+        f"{TRIALS_MEASURED} the embedded tracking server (SQLite) was measured with; above it "
         f"their metrics reach MLflow late and checkpoints wait for them: set mlflow.tracking_uri to a "
         f"`hiqc tracking serve` server on PostgreSQL, or lower max_concurrent_trials"
     )
@@ -177,12 +165,10 @@ def print_trial_table(sweep: Sweep) -> None:
     print(f"directory: {sweep.directory}")
     if spec.mlflow.tracking_uri:
         tracking = redact_uri(spec.mlflow.tracking_uri)
-    elif isinstance(sweep.directory, StoreLocation):
-        tracking = "none set (an object-store sweep needs mlflow.tracking_uri or --tracking-uri)"
+    elif (embedded := sweep.storage.embedded_tracking(sweep.directory)) is not None:
+        tracking = f"an MLflow server started for the sweep over {embedded.database}"
     else:
-        tracking = (
-            f"an MLflow server started for the sweep over {sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE}"
-        )
+        tracking = "none set (an object-store sweep needs mlflow.tracking_uri or --tracking-uri)"
     print(f"tracking: {tracking}, experiment {sweep.experiment!r}")
     eval_workers, eval_in_background = spec.resources.evaluation()
     evaluation = (
@@ -218,44 +204,33 @@ def describe_job(job: dict) -> tuple[str, bool]:
 
 def show_status(sweep: Sweep, tracking_uri: str | None) -> int:
     """What `hiqc sweep status` shows: a submitted sweep's job, then every run's state."""
-    from mlflow.exceptions import MlflowException
-
     job = read_json(sweep.directory / JOB_FILE)
-    lock = driver_lock_path(sweep.directory, LOCK_FILE)
-    # An object-store sweep's lock is on its driver's machine: seen from another one, whether a driver
-    # runs is unknown (None), and running runs keep their state.
-    driver = driver_is_running(lock) if lock.exists() or isinstance(sweep.directory, Path) else None
+    job_running = None
     if job:
         line, job_running = describe_job(job)
         print(line)
-        driver = driver or job_running
-    tracked = answering_tracking_uri_of(sweep, tracking_uri)
-    uri = tracked or embedded_read_uri(sweep)
-    embedded_server = tracked is None and uri is not None and uri.startswith("http")
-    try:
-        states, progress = read_status(sweep, uri, driver, quick=embedded_server)
-    except MlflowException:
-        if not embedded_server:
-            raise
-        # The embedded server went between its health check and these reads: its sweep has just ended (or
-        # its driver was killed), and its SQLite file has no writer now.
-        uri = embedded_store_uri(sweep)
-        states, progress = read_status(sweep, uri, driver_is_running(lock))
+    lock = sweep.storage.driver_lock_path(sweep.directory, LOCK_FILE)
+
+    def driver() -> bool | None:
+        """Whether a driver runs the sweep, asked at each read. An object-store sweep's lock is on its
+        driver's machine: seen from another one, whether a driver runs is unknown (None), and running
+        runs keep their state."""
+        running = driver_is_running(lock) if lock.exists() or sweep.storage.lock_with_sweep else None
+        return running if job_running is None else running or job_running
+
+    uri, (states, progress) = read_runs(sweep, tracking_uri, lambda uri: read_status(sweep, uri, driver()))
     print(f"MLflow: {redact_uri(uri)} (experiment {sweep.experiment!r})" if uri else "MLflow: nothing recorded yet")
     print_states(sweep, states, progress)
     return 0
 
 
-def read_status(sweep: Sweep, uri: str | None, driver: bool | None, quick: bool = False):
-    """Each run's state and, while a driver may run the sweep, the running runs' progress. `quick`: the
-    embedded server on this machine, whose requests are not retried for minutes (if it does not answer at
-    once, it has stopped)."""
+def read_status(sweep: Sweep, uri: str | None, driver: bool | None):
+    """Each run's state and, while a driver may run the sweep, the running runs' progress."""
     if uri is None:
         return run_states(sweep, None, None), {}
-    with environment(QUICK_REQUESTS if quick else {}):
-        client = client_for(uri)
-        experiment = client.get_experiment_by_name(sweep.experiment)
-        states = run_states(sweep, client, experiment.experiment_id if experiment else None)
-        if driver is False:
-            return {key: (INTERRUPTED if s == "running" else s, run) for key, (s, run) in states.items()}, {}
-        return states, running_progress(sweep, states, client)
+    client = client_for(uri)
+    experiment = client.get_experiment_by_name(sweep.experiment)
+    states = run_states(sweep, client, experiment.experiment_id if experiment else None)
+    if driver is False:
+        return {key: (INTERRUPTED if s == "running" else s, run) for key, (s, run) in states.items()}, {}
+    return states, running_progress(sweep, states, client)

@@ -1,35 +1,26 @@
 """Where a sweep keeps its files: a directory (local, or a shared filesystem mounted on every node), or
 a prefix in an S3-compatible object store, `s3://BUCKET/PREFIX`, that every node reaches.
 
-A directory is a `pathlib.Path`. An object-store prefix is a `StoreLocation`, which offers the few
-`Path` operations a sweep uses (`/`, `parent`, `name`, `is_file`, `read_text`, `write_text`) and the
-copies between it and local files. The store is the one `AWS_ENDPOINT_URL_S3` or `AWS_ENDPOINT_URL`
-names (AWS itself when neither is set), with the credentials of the standard AWS chain (environment,
-shared credentials file, instance role), which this module never reads, prints or records.
+`storage_for` is the one place that tells the two apart. It gives a `DirectoryStorage` or an
+`ObjectStorage`, and everything else asks that object: the checks before a sweep reads or writes there,
+Ray Tune's storage, where the driver's lock is, whether every node must see it, whether its sweeps may
+track to an embedded server, how a sweep's files are written there, and the sweeps it holds. A sweep's
+locations are a `pathlib.Path` in a directory and an `orchestration.object_store.StoreLocation` in an
+object store, which offers the few `Path` operations a sweep uses.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
 import os
-import uuid
+import shutil
 from pathlib import Path
 from urllib.parse import urlsplit
 
 from hiqc.errors import fail
+from orchestration.embedded_tracking import DATABASE_FILE, MLFLOW_DIR, EmbeddedTracking
+from orchestration.object_store import OBJECT_STORE_SCHEME, StoreLocation, check_reachable, tune_filesystem
 
-OBJECT_STORE_SCHEME = "s3"
-ENDPOINT_VARIABLES = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
-CONNECT_TIMEOUT_S = 10.0
-REQUEST_TIMEOUT_S = 60.0
-STORE_ATTEMPTS = 3
-# Ray Tune's checkpoints and experiment state (in the trials and the driver) are read and written with this
-# many attempts, under AWS's standard backoff (random pauses, doubling up to 20 s): enough to ride out a
-# store restarted under a running sweep. With pyarrow's three, every retried trial's restore failed at once
-# while the store was down, each costing the trial one of its `max_failures` retries.
-TUNE_STORE_ATTEMPTS = 10
 # Drivers of object-store sweeps keep their lock here (the store has no file locks).
 DRIVER_LOCKS = Path("~/.cache/hiqc/driver-locks").expanduser()
 
@@ -55,164 +46,163 @@ def is_object_store(text: str | Path) -> bool:
     return urlsplit(str(text)).scheme == OBJECT_STORE_SCHEME
 
 
-def storage_root(text: str | Path) -> "Path | StoreLocation":
-    """The sweeps' root: an absolute directory, or an object-store prefix."""
+def storage_for(text: str | Path) -> DirectoryStorage | ObjectStorage:
+    """The storage `text` names (a directory path, made absolute, or an object-store URI)."""
     if is_object_store(text):
-        return StoreLocation(str(text).rstrip("/"))
-    return Path(text).expanduser().absolute()
+        return ObjectStorage(StoreLocation(str(text).rstrip("/")))
+    return DirectoryStorage(Path(text).expanduser().absolute())
 
 
-def endpoint() -> str | None:
-    return next((os.environ[name] for name in ENDPOINT_VARIABLES if os.environ.get(name)), None)
+def depends_on_working_directory(text: str) -> bool:
+    """Whether `text` is a relative directory path, which names another directory from another cwd."""
+    return not (is_object_store(text) or text.startswith("~") or Path(text).is_absolute())
 
 
-def store_options(endpoint_url: str | None, attempts: int) -> dict:
-    """pyarrow's S3 filesystem options for the store at `endpoint_url` (AWS itself when None)."""
-    from pyarrow import fs
-
-    return {
-        "endpoint_override": endpoint_url,
-        "connect_timeout": CONNECT_TIMEOUT_S,
-        "request_timeout": REQUEST_TIMEOUT_S,
-        "retry_strategy": fs.AwsStandardS3RetryStrategy(max_attempts=attempts),
-    }
+def write_text_atomically(path: Path, text: str) -> None:
+    """`text` in the local file `path`, replacing what was there; a reader sees the old text or the new,
+    whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(text)
+    temporary.replace(path)
 
 
-@functools.lru_cache(maxsize=None)
-def filesystem_for(endpoint_url: str | None):
-    from pyarrow import fs
+class DirectoryStorage:
+    """Sweeps in the directory `root`: every node must see it at the same path (the driver checks), and
+    the sweeps there may track to an embedded server over an SQLite file in their directory."""
 
-    return fs.S3FileSystem(**store_options(endpoint_url, STORE_ATTEMPTS))
+    nodes_must_see = True
+    embedded_tracking_allowed = True
+    # The driver's lock is in the sweep directory: whoever sees the sweep sees whether a driver runs it.
+    lock_with_sweep = True
 
-
-def object_store():
-    """The pyarrow filesystem of the object store this process's environment names."""
-    return filesystem_for(endpoint())
-
-
-@functools.lru_cache(maxsize=None)
-def tune_filesystem_for(endpoint_url: str | None):
-    """The object store as Ray Tune's storage filesystem: patient (`TUNE_STORE_ATTEMPTS`), and pickled (to
-    the trials) as this call, because pyarrow's own pickle of an S3 filesystem drops its retry strategy
-    (pyarrow 26.0; apache/arrow issue 47348).
-    It carries the endpoint but no credentials: each node uses its own AWS chain."""
-    from pyarrow import fs
-
-    class TuneObjectStore(fs.S3FileSystem):
-        def __reduce__(self):
-            return tune_filesystem_for, (endpoint_url,)
-
-    return TuneObjectStore(**store_options(endpoint_url, TUNE_STORE_ATTEMPTS))
-
-
-def tune_object_store():
-    """`tune_filesystem_for` the object store this process's environment names."""
-    return tune_filesystem_for(endpoint())
-
-
-@dataclasses.dataclass(frozen=True)
-class StoreLocation:
-    """A key (or key prefix) in the object store: `s3://BUCKET/KEY`."""
-
-    uri: str
+    def __init__(self, root: Path):
+        self.root = root
 
     def __str__(self) -> str:
-        return self.uri
+        return str(self.root)
 
-    def __truediv__(self, name: str) -> "StoreLocation":
-        return StoreLocation(f"{self.uri}/{name}")
+    def check_readable(self) -> None:
+        """Nothing to check: a sweep that is not there is said where its files are looked for."""
 
-    @property
-    def path(self) -> str:
-        """`BUCKET/KEY`, the path pyarrow's S3 filesystem takes."""
-        return self.uri.removeprefix(f"{OBJECT_STORE_SCHEME}://")
+    def check_writable(self, directory: Path) -> None:
+        """Before anything starts: the sweep directory `directory` can be created and written."""
+        from hiqc.data.cache import unwritable_reason
 
-    @property
-    def bucket(self) -> str:
-        return self.path.split("/", 1)[0]
+        if (reason := unwritable_reason(directory)) is not None:
+            fail(
+                f"storage: cannot create or write the sweep directory {directory} ({reason}); "
+                f"set storage (or --storage) to a writable directory"
+            )
 
-    @property
-    def name(self) -> str:
-        return self.uri.rsplit("/", 1)[-1]
+    def check_from_node(self, marker: str | None) -> str:
+        """`hiqc doctor`'s check on one node: the directory is writable there, and (with `marker`, a file
+        the driver's machine wrote in it) it is the directory the driver writes, not one of the node's
+        own. Returns what was found."""
+        if marker is not None and not Path(marker).is_file():
+            fail(
+                f"this node does not see the directory {self.root} that the driver's machine writes (a file written "
+                f"there is not here); give storage an object-store URI s3://BUCKET/PREFIX, or a shared filesystem "
+                f"mounted at the same path on every node"
+            )
+        from hiqc.data.cache import unwritable_reason
 
-    @property
-    def parent(self) -> "StoreLocation":
-        return StoreLocation(self.uri.rsplit("/", 1)[0]) if "/" in self.path else self
+        if (reason := unwritable_reason(self.root)) is not None:
+            fail(f"cannot create or write {self.root} ({reason}); give storage a writable directory")
+        return "writable" + (", the directory the driver writes" if marker else "")
 
-    def is_file(self) -> bool:
-        from pyarrow import fs
+    def tune_storage(self, directory: Path) -> tuple[str, None]:
+        """Ray Tune's (storage_path, storage_filesystem) for the sweep in `directory`."""
+        return str(directory), None
 
-        return object_store().get_file_info(self.path).type == fs.FileType.File
+    def driver_lock_path(self, directory: Path, name: str) -> Path:
+        """The driver lock file `name` of the sweep in `directory`: in the directory itself."""
+        return directory / name
 
-    def read_bytes(self) -> bytes:
-        with object_store().open_input_stream(self.path) as stream:
-            return stream.read()
+    def local_directory(self, location: Path) -> Path:
+        """`location` as a directory of this machine's filesystem: itself."""
+        return location
 
-    def read_text(self, encoding: str = "utf-8") -> str:
-        return self.read_bytes().decode(encoding)
+    def write_text(self, location: Path, text: str) -> None:
+        """`text` at `location`, replacing what was there; a reader sees the old text or the new, whole."""
+        write_text_atomically(location, text)
 
-    def write_text(self, text: str, encoding: str = "utf-8") -> None:
-        """Written whole: an object becomes visible only when its upload completes."""
-        with object_store().open_output_stream(self.path) as stream:
-            stream.write(text.encode(encoding))
+    def put_file(self, local: Path, location: Path) -> None:
+        """The local file `local` at `location` (nothing to do when it is there already), whole once
+        it has its name."""
+        if location == local:
+            return
+        location.parent.mkdir(parents=True, exist_ok=True)
+        partial = location.with_name(f".{location.name}.part")
+        shutil.copyfile(local, partial)
+        partial.replace(location)
 
-    def mkdir(self, parents: bool = False, exist_ok: bool = False) -> None:
-        """Nothing to do: an object store has no directories, only keys."""
+    def embedded_tracking(self, directory: Path, last_server: str | None = None) -> EmbeddedTracking:
+        """The embedded tracking of the sweep in `directory` (`last_server`: see `EmbeddedTracking`)."""
+        return EmbeddedTracking(directory, last_server)
 
-    def upload(self, local: Path) -> None:
-        """Copy the local file `local` to this key."""
-        from pyarrow import fs
-
-        fs.copy_files(
-            str(local), self.path, source_filesystem=fs.LocalFileSystem(), destination_filesystem=object_store()
-        )
-
-    def download(self, local: Path) -> None:
-        """Copy this key's object to the local file `local`."""
-        from pyarrow import fs
-
-        fs.copy_files(
-            self.path, str(local), source_filesystem=object_store(), destination_filesystem=fs.LocalFileSystem()
-        )
-
-
-def write_text_atomically(location: "Path | StoreLocation", text: str) -> None:
-    """`text` at `location`, replacing what was there; a reader sees the old text or the new, whole."""
-    if isinstance(location, StoreLocation):
-        location.write_text(text)
-        return
-    location.parent.mkdir(parents=True, exist_ok=True)
-    temporary = location.with_name(f".{location.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    temporary.replace(location)
-
-
-def check_reachable(root: StoreLocation, write: bool) -> None:
-    """Before anything starts: the store answers, the bucket exists, and (with `write`) this machine may
-    write under `root` (a probe object, written and deleted). Else one line saying which and what to
-    check."""
-    from pyarrow import fs
-
-    store = object_store()
-    where = f"storage {root}" + (f" (endpoint {endpoint()})" if endpoint() else "")
-    remedy = (
-        "check the bucket name, AWS_ENDPOINT_URL (or AWS_ENDPOINT_URL_S3) for an S3-compatible store, "
-        "and the AWS credentials (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, ~/.aws/credentials)"
-    )
-    try:
-        if store.get_file_info(root.bucket).type == fs.FileType.NotFound:
-            fail(f"{where}: the bucket {root.bucket!r} does not exist; create it, or {remedy}")
-        if write:
-            probe = root / f".hiqc-probe-{uuid.uuid4().hex}"
-            probe.write_text("")
-            store.delete_file(probe.path)
-    except OSError as err:
-        fail(f"{where} cannot be reached: {err}; {remedy}")
+    def embedded_stores(self) -> list[EmbeddedTracking]:
+        """The embedded tracking of every sweep here that has recorded runs in one, by sweep name."""
+        return [
+            EmbeddedTracking(database.parent.parent)
+            for database in sorted(self.root.glob(f"*/{MLFLOW_DIR}/{DATABASE_FILE}"))
+        ]
 
 
-def driver_lock_path(directory: "Path | StoreLocation", name: str) -> Path:
-    """The driver lock file `name` of the sweep in `directory`: in the directory itself; for an object
-    store, which has no file locks, on this machine (so it keeps out a second driver of this machine only)."""
-    if isinstance(directory, StoreLocation):
+class ObjectStorage:
+    """Sweeps under the object-store prefix `root`: every node reaches it itself, it has no file locks
+    (the driver's lock is on its machine), and its sweeps track to a server every node reaches (an SQLite
+    file on the driver would not be, and could not be read by `hiqc sweep status` from another machine)."""
+
+    nodes_must_see = False
+    embedded_tracking_allowed = False
+    lock_with_sweep = False
+
+    def __init__(self, root: StoreLocation):
+        self.root = root
+
+    def __str__(self) -> str:
+        return str(self.root)
+
+    def check_readable(self) -> None:
+        """Before a sweep is read: the store answers and its bucket exists, else one line."""
+        check_reachable(self.root, write=False)
+
+    def check_writable(self, directory: StoreLocation) -> None:
+        """Before anything starts: the store answers and takes writes under the storage, else one line."""
+        check_reachable(self.root, write=True)
+
+    def check_from_node(self, marker: str | None) -> str:
+        """`hiqc doctor`'s check on one node: the store answers it and takes its writes."""
+        check_reachable(self.root, write=True)
+        return "answers and takes writes"
+
+    def tune_storage(self, directory: StoreLocation):
+        """Ray Tune's (storage_path, storage_filesystem) for the sweep in `directory`: its path in the store,
+        with the store's filesystem (whose endpoint every trial then uses)."""
+        return directory.path, tune_filesystem()
+
+    def driver_lock_path(self, directory: StoreLocation, name: str) -> Path:
+        """The driver lock file `name` of the sweep in `directory`, on this machine: it keeps out a second
+        driver of this machine only."""
         return DRIVER_LOCKS / f"{hashlib.sha256(directory.uri.encode()).hexdigest()[:16]}-{name}"
-    return directory / name
+
+    def local_directory(self, location: StoreLocation) -> None:
+        """None: no location in the store is a directory of this machine."""
+        return None
+
+    def write_text(self, location: StoreLocation, text: str) -> None:
+        """`text` at `location`, whole: an object becomes visible only when its upload completes."""
+        location.write_text(text)
+
+    def put_file(self, local: Path, location: StoreLocation) -> None:
+        """The local file `local` at `location`, whole once its upload completes."""
+        location.upload(local)
+
+    def embedded_tracking(self, directory: StoreLocation, last_server: str | None = None) -> None:
+        """None: an object-store sweep tracks to a server."""
+        return None
+
+    def embedded_stores(self) -> list[EmbeddedTracking]:
+        """None: the sweeps here track to servers."""
+        return []

@@ -21,8 +21,9 @@ from typing import Any
 
 from hiqc.errors import HiqcError, fail
 from hiqc.schema import axis_value_label, run_name, variant_label
+from orchestration.object_store import StoreLocation
 from orchestration.spec import Environment, SweepSpec, validate_spec
-from orchestration.storage import StoreLocation, storage_root
+from orchestration.storage import DirectoryStorage, ObjectStorage, storage_for
 
 # Keys a spec sets through its own fields, never through overrides.
 RESERVED_KEYS = {
@@ -90,6 +91,7 @@ class Sweep:
 
     spec: SweepSpec
     text: str  # the YAML as written, logged with every run
+    storage: DirectoryStorage | ObjectStorage  # where its directory is
     directory: Path | StoreLocation  # <storage>/<name>: an absolute directory, or an object-store prefix
     trials: tuple[Trial, ...]  # the Tune trials
 
@@ -192,8 +194,8 @@ def expand(spec: SweepSpec, text: str, storage: str | Path | None = None) -> Swe
             if key in RESERVED_KEYS:
                 fail(f"{path}.{key}: set through the spec's {RESERVED_KEYS[key]!r}, not as an override")
 
-    directory = storage_root(storage or spec.storage) / spec.name
-    sweep = Sweep(spec=spec, text=text, directory=directory, trials=())
+    storage = storage_for(storage or spec.storage)
+    sweep = Sweep(spec=spec, text=text, storage=storage, directory=storage.root / spec.name, trials=())
     grid_points = [dict(zip(spec.grid, values)) for values in itertools.product(*spec.grid.values())]
     trials = []
     for method in spec.methods:

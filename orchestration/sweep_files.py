@@ -7,7 +7,8 @@ where the sweep's runs are tracked. It holds:
 - `job.json`: a submitted sweep's Ray Job id and dashboard address;
 - `driver.lock`: locked by the driver running the sweep (its pid inside); for an object store, on the
   driver's machine (`~/.cache/hiqc/driver-locks/`);
-- `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only);
+- `mlflow/`: the embedded tracking server's SQLite file and artifacts (directory storage only;
+  `orchestration.embedded_tracking`);
 - `data/`: datasets generated offline for the sweep, and staged ones, with their checksums;
 - `tune/`: the Ray Tune experiment (its state and the trials' checkpoints);
 - `results-cache/`: the metric histories the dashboards have read (`dashboards.history_cache`).
@@ -16,30 +17,33 @@ where the sweep's runs are tracked. It holds:
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from hiqc.errors import fail
-from orchestration import cluster
-from orchestration.storage import StoreLocation, check_reachable, storage_root, write_text_atomically
-from orchestration.store_reads import give_planner_statistics
+from orchestration.embedded_tracking import EmbeddedTracking
+from orchestration.object_store import StoreLocation
+from orchestration.storage import storage_for
 from orchestration.sweep import Sweep, parse_spec
 from orchestration.tracking import check_tracking_server
 
 TUNE_DIR = "tune"
-MLFLOW_DIR = "mlflow"
 SPEC_FILE = "spec.yaml"
 RECORD_FILE = "sweep.json"
 JOB_FILE = "job.json"
 LOCK_FILE = "driver.lock"
 RESULTS_CACHE_DIR = "results-cache"
 
+T = TypeVar("T")
+
 
 def find_sweep(name: str, storage: str) -> Sweep:
     """The sweep `name` found again under `storage` (a directory or an object-store URI), from the spec
     saved when it first ran."""
-    root = storage_root(storage)
-    if isinstance(root, StoreLocation):
-        check_reachable(root, write=False)
+    found_in = storage_for(storage)
+    found_in.check_readable()
+    root = found_in.root
     spec_file = root / name / SPEC_FILE
     if not spec_file.is_file():
         fail(
@@ -53,8 +57,9 @@ def read_json(path: Path | StoreLocation) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def write_json(path: Path | StoreLocation, data: dict) -> None:
-    write_text_atomically(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+def write_json(sweep: Sweep, name: str, data: dict) -> None:
+    """The sweep's file `name`, holding `data` as JSON."""
+    sweep.storage.write_text(sweep.directory / name, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def tracking_uri_and_source(sweep: Sweep, given: str | None) -> tuple[str | None, str]:
@@ -83,26 +88,20 @@ def answering_tracking_uri_of(sweep: Sweep, given: str | None) -> str | None:
     return uri
 
 
-def status_store_uri(sweep: Sweep, given: str | None) -> str | None:
-    """Where to read the sweep's runs from: its tracking server (once it answers), else its embedded store
-    (see `embedded_read_uri`). None when no run can have been recorded yet."""
-    return answering_tracking_uri_of(sweep, given) or embedded_read_uri(sweep)
+def embedded_tracking_of(sweep: Sweep) -> EmbeddedTracking | None:
+    """The sweep's embedded tracking, with the server its record says was last started; None in storage
+    whose sweeps track to a server."""
+    return sweep.storage.embedded_tracking(
+        sweep.directory, read_json(sweep.directory / RECORD_FILE).get("embedded_server")
+    )
 
 
-def embedded_read_uri(sweep: Sweep) -> str | None:
-    """Where to read an embedded store: its server while one runs (the SQLite file has one writer, which
-    may be creating its tables), else the SQLite file itself. Either way the file gets its planner's
-    statistics first, so that reading each run's history costs the same however many runs it holds."""
-    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
-    if isinstance(database, Path) and database.is_file():
-        give_planner_statistics(database)
-    embedded = read_json(sweep.directory / RECORD_FILE).get("embedded_server")
-    if embedded and cluster.server_answers(embedded):
-        return embedded
-    return embedded_store_uri(sweep)
-
-
-def embedded_store_uri(sweep: Sweep) -> str | None:
-    """The embedded store's SQLite file, None before a driver created it."""
-    database = sweep.directory / MLFLOW_DIR / cluster.EMBEDDED_DATABASE
-    return f"sqlite:///{database}" if database.is_file() else None
+def read_runs(sweep: Sweep, given: str | None, read: Callable[[str | None], T]) -> tuple[str | None, T]:
+    """`read(uri)` where the sweep's runs are, and that URI: its tracking server (once it answers), else
+    its embedded tracking (`EmbeddedTracking.read`: through the server while one answers, else from the
+    SQLite file); `read(None)` when no run can have been recorded yet."""
+    if (uri := answering_tracking_uri_of(sweep, given)) is not None:
+        return uri, read(uri)
+    if (embedded := embedded_tracking_of(sweep)) is None:
+        return None, read(None)
+    return embedded.read(read)

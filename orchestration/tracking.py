@@ -112,6 +112,12 @@ def unanswered_reason(err: Exception) -> str:
     return getattr(cause, "strerror", None) or str(cause)
 
 
+def experiment_page(server: str, experiment_id: str) -> str:
+    """The MLflow UI's page of an experiment's training runs. The UI opens in its GenAI mode unless the
+    address asks for the machine-learning one (its choice is then kept in the browser)."""
+    return f"{server}/#/experiments/{experiment_id}?workflowType=machine_learning"
+
+
 def experiment_id_for(client, name: str) -> str:
     """The id of the active experiment `name`, created when missing."""
     from mlflow.exceptions import MlflowException

@@ -449,13 +449,13 @@ def test_storage_uri_that_cannot_be_reached_is_one_line_before_anything_starts(t
 def test_datasets_published_to_the_store_are_fetched_once_and_a_damaged_copy_is_replaced(
     tmp_path, services, head_only_stitch, monkeypatch
 ):
-    from orchestration import datasets, storage
+    from orchestration import datasets, object_store
 
     store = services["store"]
     for name, value in store.env.items():
         monkeypatch.setenv(name, value)
     monkeypatch.setattr(datasets, "NODE_CACHE", tmp_path / "node-cache")
-    location = storage.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
+    location = object_store.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
     files = sorted(head_only_stitch.glob("*.npz"))
     datasets.publish(files, location)
     checksums = json.loads((location / datasets.CHECKSUMS_FILE).read_text())
@@ -490,10 +490,10 @@ def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services
     fetch fails with one line, the system's reason and the free space, and leaves no partial file."""
     if (problem := isolation_problem()) is not None:
         pytest.skip(problem)
-    from orchestration import datasets, storage
+    from orchestration import datasets, object_store
 
     store = services_starting["store"]
-    location = storage.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
+    location = object_store.StoreLocation(f"s3://{store.bucket}/published/{secrets.token_hex(4)}")
     env = base_env(HOME=str(tmp_path / "home"), **store.env)
     with pytest.MonkeyPatch.context() as patch:
         for name, value in store.env.items():
@@ -504,7 +504,7 @@ def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services
     fetch = (
         "import json, os, sys\n"
         "from orchestration.datasets import node_cache_for, on_this_node\n"
-        "from orchestration.storage import StoreLocation\n"
+        "from orchestration.object_store import StoreLocation\n"
         "try:\n"
         "    on_this_node(sys.argv[1])\n"
         "except Exception as err:\n"
@@ -532,11 +532,11 @@ def test_a_fetch_into_a_full_node_cache_fails_with_one_reason(tmp_path, services
 
 def test_tunes_object_store_reaches_the_trials_with_its_retries():
     """Ray Tune's storage filesystem, pickled to a trial's process (another Python here), is rebuilt by
-    orchestration.storage with its many attempts: pyarrow's own pickle of an S3 filesystem drops its
+    orchestration.object_store with its many attempts: pyarrow's own pickle of an S3 filesystem drops its
     retry strategy, and the trials would restore their checkpoints with three."""
     import cloudpickle
 
-    from orchestration import storage
+    from orchestration import object_store
 
     endpoint = f"http://127.0.0.1:{free_port()}"
     show = (
@@ -547,14 +547,14 @@ def test_tunes_object_store_reaches_the_trials_with_its_retries():
     )
     rebuilt = subprocess.run(
         [str(BIN / "python"), "-c", show],
-        input=cloudpickle.dumps(storage.tune_filesystem_for(endpoint)),
+        input=cloudpickle.dumps(object_store.tune_filesystem_for(endpoint)),
         capture_output=True,
         timeout=60,
     )
     assert rebuilt.returncode == 0, rebuilt.stderr.decode()[-2000:]
     assert rebuilt.stdout.decode().split() == [
         "TuneObjectStore",
-        "orchestration.storage",
+        "orchestration.object_store",
         "tune_filesystem_for",
         endpoint,
     ]

@@ -1,4 +1,4 @@
-"""The embedded MLflow server (orchestration.cluster.MlflowServer) ends with the process that started
+"""The embedded MLflow server (orchestration.embedded_tracking.MlflowServer) ends with the process that started
 it, however that ends: here killed, from a process with many threads as a sweep driver has (Ray's,
 gRPC's, MLflow's). (Stopped by its starter, the sweep tests check that it leaves nothing behind.) A
 parent-death signal, which the server once relied on, arrives once per exiting thread, and `mlflow
@@ -15,14 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.cluster import server_answers
+from orchestration.embedded_tracking import server_answers
 
 pytestmark = pytest.mark.slow
 
 STARTER = """
 import os, sys, threading, time
 from pathlib import Path
-from orchestration.cluster import MlflowServer
+from orchestration.embedded_tracking import MlflowServer
 for _ in range(300):
     threading.Thread(target=time.sleep, args=(600,), daemon=True).start()
 server = MlflowServer(Path(sys.argv[1]))

@@ -1,18 +1,21 @@
-"""`hiqc sweep status` on an embedded store whose server stops between its health check and the reads
-(the sweep has just ended): the runs are read from the SQLite file instead, in seconds, not after
-minutes of retries."""
+"""`hiqc sweep status` and the dashboards on an embedded store whose server stops between its health
+check and the reads (the sweep has just ended): the runs are read from the SQLite file instead, in
+seconds, not after minutes of retries."""
 
 from __future__ import annotations
 
+import argparse
 import http.server
 import threading
 import time
 
+import pytest
 import yaml
 
 from hiqc.cli import main
+from orchestration.embedded_tracking import MLFLOW_DIR
 from orchestration.sweep import parse_spec
-from orchestration.sweep_files import MLFLOW_DIR, RECORD_FILE, SPEC_FILE, write_json
+from orchestration.sweep_files import RECORD_FILE, SPEC_FILE, write_json
 from orchestration.tracking import RunLogger, client_for, experiment_id_for
 from orchestration.tracking_writes import MetricWriter
 
@@ -33,7 +36,10 @@ class HealthOnly(http.server.BaseHTTPRequestHandler):
         pass
 
 
-def test_status_reads_the_sqlite_file_when_the_embedded_server_stops_answering(tmp_path, capsys):
+@pytest.fixture
+def ending(tmp_path):
+    """A sweep whose runs are all in its embedded store, whose record names a server that answers its
+    health check and nothing else."""
     spec = {
         "name": "ending",
         "methods": ["gcbc"],
@@ -55,16 +61,38 @@ def test_status_reads_the_sqlite_file_when_the_embedded_server_stops_answering(t
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
         url = f"http://127.0.0.1:{server.server_address[1]}"
-        write_json(sweep.directory / RECORD_FILE, {"embedded_server": url, "experiment": sweep.experiment})
-        started = time.monotonic()
-        assert main(["sweep", "status", "ending", "--storage", str(tmp_path / "sweeps")]) == 0
-        elapsed = time.monotonic() - started
+        write_json(sweep, RECORD_FILE, {"embedded_server": url, "experiment": sweep.experiment})
+        yield sweep
     finally:
         server.shutdown()
+
+
+def test_status_reads_the_sqlite_file_when_the_embedded_server_stops_answering(ending, tmp_path, capsys):
+    sweep = ending
+    started = time.monotonic()
+    assert main(["sweep", "status", "ending", "--storage", str(tmp_path / "sweeps")]) == 0
+    elapsed = time.monotonic() - started
     shown = capsys.readouterr().out
     assert f"MLflow: sqlite:///{sweep.directory / MLFLOW_DIR / 'mlflow.db'}" in shown, shown
     assert "sweep ending: 2 finished, 0 running, 0 pending, 0 failed" in shown, shown
     for run in sweep.runs:
         assert any(line.split()[:2] == ["finished", run.name] for line in shown.splitlines()), shown
     # MLflow's default retries of a failing server take minutes.
+    assert elapsed < 30, elapsed
+
+
+def test_a_report_reads_the_sqlite_file_when_the_embedded_server_stops_answering(ending, tmp_path):
+    from dashboards.cli import runs_source
+    from dashboards.fetch import load_runs
+
+    sweep = ending
+    found = argparse.Namespace(
+        name="ending", storage=str(tmp_path / "sweeps"), experiment=None, tracking_uri=None, sweep=None
+    )
+    started = time.monotonic()
+    runs = load_runs(*runs_source(found))
+    elapsed = time.monotonic() - started
+    assert runs.tracking_uri == f"sqlite:///{sweep.directory / MLFLOW_DIR / 'mlflow.db'}"
+    assert sorted(run.name for run in runs.runs) == sorted(run.name for run in sweep.runs)
+    assert {run.status for run in runs.runs} == {"FINISHED"}
     assert elapsed < 30, elapsed

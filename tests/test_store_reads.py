@@ -112,13 +112,13 @@ def test_last_points_are_each_metrics_highest_step(tmp_path):
 def test_the_embedded_store_of_a_sweep_gets_statistics_when_status_or_a_report_finds_it(store, tmp_path):
     import yaml
 
-    from orchestration.sweep_files import embedded_read_uri, find_sweep
+    from orchestration.sweep_files import embedded_tracking_of, find_sweep
 
     directory = tmp_path / "sweeps" / "reads"
     (directory / "mlflow").mkdir(parents=True)
     store.rename(directory / "mlflow" / "mlflow.db")
     spec = {"name": "reads", "methods": ["gcbc"], "environments": [SCENE], "seeds": [0]}
     (directory / "spec.yaml").write_text(yaml.safe_dump(spec))
-    uri = embedded_read_uri(find_sweep("reads", str(tmp_path / "sweeps")))
+    uri = embedded_tracking_of(find_sweep("reads", str(tmp_path / "sweeps"))).read_uri()
     assert uri == f"sqlite:///{directory / 'mlflow' / 'mlflow.db'}"  # no server runs: the file itself
     assert "index_metrics_run_uuid_key_step (run_uuid=? AND key=?)" in query_plan(directory / "mlflow" / "mlflow.db")

@@ -101,10 +101,9 @@ def test_a_copy_cut_short_is_never_finished_and_its_run_trains(tmp_path, capsys)
 
     from bench.local_cluster import wait_until
     from hiqc.environ import environment
-    from orchestration.cluster import MlflowServer
+    from orchestration.embedded_tracking import QUICK_REQUESTS, MlflowServer
     from orchestration.identity import sweep_identities
     from orchestration.reuse import stores_in_reach, take_finished
-    from orchestration.status import QUICK_REQUESTS
     from orchestration.tracking import client_for, experiment_id_for, the_run
 
     spec = write_spec(tmp_path, "taker", environments=[GENERATED], seeds=[0])

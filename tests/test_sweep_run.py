@@ -159,7 +159,7 @@ def cluster(tmp_path_factory):
 @pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory):
     """A real MLflow tracking server that the cluster tests pass as --tracking-uri."""
-    from orchestration.cluster import MlflowServer
+    from orchestration.embedded_tracking import MlflowServer
 
     server = MlflowServer(tmp_path_factory.mktemp("mlflow"))
     server.start()
@@ -325,7 +325,8 @@ def test_mlflow_ui_opens_the_sweep_on_its_training_runs(smoke, tmp_path):
     from mlflow import MlflowClient
 
     from dashboards.browser import CHROMIUM, open_in_chromium
-    from orchestration.cluster import MlflowServer, experiment_page
+    from orchestration.embedded_tracking import MlflowServer
+    from orchestration.tracking import experiment_page
 
     if not CHROMIUM.is_file():
         pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)")
