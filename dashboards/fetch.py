@@ -12,16 +12,14 @@ per-run index.
 from __future__ import annotations
 
 import json
-import os
 import tempfile
-from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
 from dashboards.history_cache import History, HistoryCache, default_cache_dir
+from hiqc.environ import environment
 from hiqc.errors import fail
 from hiqc.schema import (
     ANY_CODE_IDENTITY_TAG,
@@ -40,9 +38,8 @@ from hiqc.schema import (
     axes_of_tags,
 )
 from orchestration.embedded_tracking import EmbeddedTracking, served_artifact
-from orchestration.store_reads import give_planner_statistics, last_points
+from orchestration.store_reads import give_planner_statistics, last_points, searched_runs
 
-RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
 
@@ -126,7 +123,15 @@ def _read_runs(experiment: str, uri: str, sweep: str | None, cache_dir: Path | N
     found = client.get_experiment_by_name(experiment)
     if found is None:
         fail(f"no MLflow experiment named {experiment!r} at {uri}")
-    records, untagged = _parse_runs(list(_search_all_runs(client, found.experiment_id, sweep)))
+    if sweep and "'" in sweep:
+        fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
+    search = searched_runs(
+        client,
+        [found.experiment_id],
+        filter_string=f"tags.`{SWEEP_TAG}` = '{sweep}'" if sweep else "",
+        order_by=["attributes.start_time ASC"],
+    )
+    records, untagged = _parse_runs(list(search))
     if not records:
         where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
         fail(f"no hiqc runs in {where} at {uri}")
@@ -179,28 +184,6 @@ def _served_artifact(client, run_id: str, uri: str, name: str) -> Path | None:
     database = sqlite_database_path(uri)
     path = served_artifact(database, client.get_run(run_id).info.artifact_uri, name) if database else None
     return path if path is not None and path.is_file() else None
-
-
-def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:
-    from mlflow.entities import ViewType
-
-    if sweep and "'" in sweep:
-        fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
-    filter_string = f"tags.`{SWEEP_TAG}` = '{sweep}'" if sweep else ""
-    page_token = None
-    while True:
-        page = client.search_runs(
-            [experiment_id],
-            filter_string=filter_string,
-            run_view_type=ViewType.ACTIVE_ONLY,
-            max_results=RUNS_PAGE_SIZE,
-            order_by=["attributes.start_time ASC"],
-            page_token=page_token,
-        )
-        yield from page
-        page_token = page.token
-        if not page_token:
-            return
 
 
 def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
@@ -304,7 +287,9 @@ def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, s
     for record in records:
         first_run_of_sweep.setdefault(record.sweep, record)
     specs, problems = {}, {}
-    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, _artifact_progress_bar_off():
+    # MLflow draws a progress bar on stderr for every download; a report command should not.
+    progress_bar_off = environment({"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
+    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, progress_bar_off:
         for sweep_name, record in sorted(first_run_of_sweep.items()):
             try:
                 local = _served_artifact(client, record.run_id, uri, SPEC_ARTIFACT) or client.download_artifacts(
@@ -316,21 +301,6 @@ def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, s
                     f"{SPEC_ARTIFACT} of run {record.run_id} could not be read: {_first_sentence(str(err))}"
                 )
     return specs, problems
-
-
-@contextmanager
-def _artifact_progress_bar_off() -> Iterator[None]:
-    """MLflow draws a progress bar on stderr for every download; a report command should not."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    previous = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if previous is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = previous
 
 
 def _first_sentence(text: str) -> str:

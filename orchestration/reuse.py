@@ -28,10 +28,10 @@ from hiqc.schema import (
 )
 from orchestration.embedded_tracking import QUICK_REQUESTS
 from orchestration.identity import Identity
+from orchestration.store_reads import searched_runs
 from orchestration.sweep import RunSpec, Sweep
 from orchestration.tracking import (
     PARAMS_PER_BATCH,
-    RUNS_PAGE_SIZE,
     client_for,
     is_unfinished_copy,
     one_line,
@@ -86,18 +86,9 @@ def finished_runs(uri: str) -> Iterator[Any]:
     client = client_for(uri)
     experiments = [experiment.experiment_id for experiment in client.search_experiments()]
     for start in range(0, len(experiments), EXPERIMENTS_PER_SEARCH):
-        token = None
-        while True:
-            page = client.search_runs(
-                experiments[start : start + EXPERIMENTS_PER_SEARCH],
-                filter_string="attributes.status = 'FINISHED'",
-                max_results=RUNS_PAGE_SIZE,
-                page_token=token,
-            )
-            yield from page
-            token = page.token
-            if not token:
-                break
+        yield from searched_runs(
+            client, experiments[start : start + EXPERIMENTS_PER_SEARCH], filter_string="attributes.status = 'FINISHED'"
+        )
 
 
 def runs_in_reach(stores: list[str]) -> list[Source]:
@@ -183,17 +174,10 @@ def copy_run(source: Source, client, experiment_id: str, run: RunSpec, spec_text
 def runs_by_key(client, experiment_id: str) -> dict[str, list]:
     """The active MLflow runs of the experiment by run key, each key's oldest first (ties by run id), as
     `runs_of_key` gives them, in one paged search instead of one search per run."""
-    runs, token = {}, None
-    while True:
-        page = client.search_runs([experiment_id], max_results=RUNS_PAGE_SIZE, page_token=token)
-        for run in page:
-            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), []).append(run)
-        token = page.token
-        if not token:
-            return {
-                key: sorted(found, key=lambda run: (run.info.start_time, run.info.run_id))
-                for key, found in runs.items()
-            }
+    runs = {}
+    for run in searched_runs(client, [experiment_id]):
+        runs.setdefault(run.data.tags.get(RUN_KEY_TAG), []).append(run)
+    return {key: sorted(found, key=lambda run: (run.info.start_time, run.info.run_id)) for key, found in runs.items()}
 
 
 def take_finished(

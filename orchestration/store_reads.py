@@ -1,5 +1,6 @@
-"""Reading a tracking store in time linear in its runs: statistics for SQLite's query planner, and the
-last point of each metric as `search_runs` returns it, for the reads that need no whole history.
+"""Reading a tracking store in time linear in its runs: its runs searched page by page, statistics for
+SQLite's query planner, and the last point of each metric as `search_runs` returns it, for the reads
+that need no whole history.
 
 MLflow's metric-history query filters on the run and the key and sorts by timestamp, step and value.
 Without statistics, SQLite answers it from the metrics table's primary key (key first), which reads
@@ -13,12 +14,26 @@ from __future__ import annotations
 
 import contextlib
 import sqlite3
+from collections.abc import Iterator
 from pathlib import Path
 
+RUNS_PAGE_SIZE = 1000
 # Rows of each index sampled for the statistics.
 ANALYSIS_ROWS = 1000
 # How long to wait for the store's writer (an embedded server logging) before going on without statistics.
 WRITER_WAIT_S = 2.0
+
+
+def searched_runs(client, experiment_ids: list[str], **search) -> Iterator:
+    """Every run `client.search_runs(experiment_ids, **search)` finds (a filter, an order, a view), page by
+    page."""
+    token = None
+    while True:
+        page = client.search_runs(experiment_ids, max_results=RUNS_PAGE_SIZE, page_token=token, **search)
+        yield from page
+        token = page.token
+        if not token:
+            return
 
 
 def give_planner_statistics(database: Path) -> bool:

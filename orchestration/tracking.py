@@ -44,6 +44,7 @@ from hiqc.schema import (
 from orchestration.datasets import DatasetRecord
 from orchestration.identity import Identity
 from orchestration.spec import has_credentials
+from orchestration.store_reads import searched_runs
 from orchestration.sweep import RunSpec
 from orchestration.tracking_writes import MetricWriter
 
@@ -51,7 +52,6 @@ VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflo
 # MLflow accepts at most this many params in one log_batch call.
 PARAMS_PER_BATCH = 100
 MAX_FAILURE_LENGTH = 500
-RUNS_PAGE_SIZE = 1000
 # A tracking server a command is given is asked once before anything starts, without retries and for at
 # most this long: MLflow's own settings retry a request for minutes, which suits trials logging through a
 # server's hiccup, not a wrong or stopped server.
@@ -223,20 +223,13 @@ def is_unfinished_copy(run) -> bool:
 
 def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
     """Every MLflow run of `sweep`, by run key."""
-    runs, token = {}, None
-    while True:
-        page = client.search_runs(
-            [experiment_id],
-            filter_string=f"tags.`{SWEEP_TAG}` = '{sweep}'",
-            max_results=RUNS_PAGE_SIZE,
-            order_by=["attributes.start_time ASC"],
-            page_token=token,
-        )
-        for run in page:
-            runs.setdefault(run.data.tags.get(RUN_KEY_TAG), run)
-        token = page.token
-        if not token:
-            return runs
+    runs = {}
+    search = searched_runs(
+        client, [experiment_id], filter_string=f"tags.`{SWEEP_TAG}` = '{sweep}'", order_by=["attributes.start_time ASC"]
+    )
+    for run in search:
+        runs.setdefault(run.data.tags.get(RUN_KEY_TAG), run)
+    return runs
 
 
 def last_logged_step(client, run_id: str, metric: str) -> int:

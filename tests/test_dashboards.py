@@ -337,9 +337,9 @@ def test_variants_table_puts_ablation_and_grid_next_to_the_default(report_dir):
 
 
 def test_runs_are_read_page_by_page(store, monkeypatch):
-    from dashboards import fetch
+    from orchestration import store_reads
 
-    monkeypatch.setattr(fetch, "RUNS_PAGE_SIZE", 4)
+    monkeypatch.setattr(store_reads, "RUNS_PAGE_SIZE", 4)
     paged = load_runs("unit-sweep", store)
     assert len(paged.runs) == 23 and len({run.run_id for run in paged.runs}) == 23
     assert len(paged.untagged_run_ids) == 1
