@@ -11,6 +11,7 @@ object store, which offers the few `Path` operations a sweep uses.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import shutil
@@ -67,7 +68,17 @@ def write_text_atomically(path: Path, text: str) -> None:
     temporary.replace(path)
 
 
-class DirectoryStorage:
+@dataclasses.dataclass(frozen=True)
+class Storage:
+    """What both kinds of storage have: the root their sweeps' directories are in, which names them."""
+
+    root: Path | StoreLocation
+
+    def __str__(self) -> str:
+        return str(self.root)
+
+
+class DirectoryStorage(Storage):
     """Sweeps in the directory `root`: every node must see it at the same path (the driver checks), and
     the sweeps there may track to an embedded server over an SQLite file in their directory."""
 
@@ -75,12 +86,6 @@ class DirectoryStorage:
     embedded_tracking_allowed = True
     # The driver's lock is in the sweep directory: whoever sees the sweep sees whether a driver runs it.
     lock_with_sweep = True
-
-    def __init__(self, root: Path):
-        self.root = root
-
-    def __str__(self) -> str:
-        return str(self.root)
 
     def check_readable(self) -> None:
         """Nothing to check: a sweep that is not there is said where its files are looked for."""
@@ -149,7 +154,7 @@ class DirectoryStorage:
         ]
 
 
-class ObjectStorage:
+class ObjectStorage(Storage):
     """Sweeps under the object-store prefix `root`: every node reaches it itself, it has no file locks
     (the driver's lock is on its machine), and its sweeps track to a server every node reaches (an SQLite
     file on the driver would not be, and could not be read by `hiqc sweep status` from another machine)."""
@@ -157,12 +162,6 @@ class ObjectStorage:
     nodes_must_see = False
     embedded_tracking_allowed = False
     lock_with_sweep = False
-
-    def __init__(self, root: StoreLocation):
-        self.root = root
-
-    def __str__(self) -> str:
-        return str(self.root)
 
     def check_readable(self) -> None:
         """Before a sweep is read: the store answers and its bucket exists, else one line."""
@@ -204,5 +203,5 @@ class ObjectStorage:
         return None
 
     def embedded_stores(self) -> list[EmbeddedTracking]:
-        """None: the sweeps here track to servers."""
+        """None has one: the sweeps here track to servers."""
         return []
