@@ -187,6 +187,12 @@ class EmbeddedTracking:
             uri = self.file_uri if self.recorded() else None
             return uri, read(uri)
 
+    @classmethod
+    def every_one_under(cls, root: Path) -> list[EmbeddedTracking]:
+        """The embedded tracking of every sweep directory in `root` whose store a driver created, by
+        sweep name."""
+        return [cls(database.parent.parent) for database in sorted(root.glob(f"*/{MLFLOW_DIR}/{DATABASE_FILE}"))]
+
     def browse_command(self) -> str:
         """The command that serves the sweep's results after the sweep has ended."""
         return (

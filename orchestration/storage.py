@@ -19,7 +19,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from hiqc.errors import fail
-from orchestration.embedded_tracking import DATABASE_FILE, MLFLOW_DIR, EmbeddedTracking
+from orchestration.embedded_tracking import EmbeddedTracking
 from orchestration.object_store import OBJECT_STORE_SCHEME, StoreLocation, check_reachable, tune_filesystem
 
 # Drivers of object-store sweeps keep their lock here (the store has no file locks).
@@ -148,10 +148,7 @@ class DirectoryStorage(Storage):
 
     def embedded_stores(self) -> list[EmbeddedTracking]:
         """The embedded tracking of every sweep here that has recorded runs in one, by sweep name."""
-        return [
-            EmbeddedTracking(database.parent.parent)
-            for database in sorted(self.root.glob(f"*/{MLFLOW_DIR}/{DATABASE_FILE}"))
-        ]
+        return EmbeddedTracking.every_one_under(self.root)
 
 
 class ObjectStorage(Storage):
