@@ -12,16 +12,14 @@ per-run index.
 from __future__ import annotations
 
 import json
-import os
 import tempfile
-from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
 from dashboards.history_cache import History, HistoryCache, default_cache_dir
+from hiqc.environ import environment
 from hiqc.errors import fail
 from hiqc.schema import (
     ANY_CODE_IDENTITY_TAG,
@@ -39,12 +37,9 @@ from hiqc.schema import (
     VERSIONS_TAG,
     axes_of_tags,
 )
-from orchestration.store_reads import give_planner_statistics, last_points
+from orchestration.embedded_tracking import EmbeddedTracking, served_artifact
+from orchestration.store_reads import give_planner_statistics, last_points, searched_runs
 
-# Where a sweep's embedded MLflow server keeps proxied artifacts: beside its SQLite file.
-SERVED_ARTIFACTS_DIR = "artifacts"
-
-RUNS_PAGE_SIZE = 1000
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
 
@@ -93,37 +88,58 @@ class SweepRuns:
 
 
 def load_runs(
-    experiment: str, tracking_uri: str | None = None, sweep: str | None = None, cache_dir: Path | None = None
+    experiment: str,
+    tracking_uri: str | None = None,
+    sweep: str | None = None,
+    cache_dir: Path | None = None,
+    embedded: EmbeddedTracking | None = None,
 ) -> SweepRuns:
     """Read every active run of `experiment` (only those tagged `hiqc.sweep` = `sweep` if given), its
-    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`).
+    histories through the results cache in `cache_dir` (default: `history_cache.default_cache_dir`), from
+    `tracking_uri`, or from a sweep's `embedded` tracking: through its server while one answers, else from
+    its SQLite file (`EmbeddedTracking.read`).
 
     Raises HiqcError, with one line, when the store cannot be reached, the experiment does not exist or
     has no runs, or two runs claim the same method, env, seed and variant.
     """
-    uri = tracking_uri or _default_tracking_uri()
-    _check_reachable(uri)
-    from mlflow import MlflowClient  # after the check: importing MLflow takes seconds
-    from mlflow.exceptions import MlflowException
+    uri = None if embedded else tracking_uri or _default_tracking_uri()
+    if uri is not None:
+        _check_reachable(uri)
+    from mlflow.exceptions import MlflowException  # after the check: importing MLflow takes seconds
     from sqlalchemy.exc import SQLAlchemyError
 
     try:
-        client = MlflowClient(tracking_uri=uri)
-        found = client.get_experiment_by_name(experiment)
-        if found is None:
-            fail(f"no MLflow experiment named {experiment!r} at {uri}")
-        raw_runs = list(_search_all_runs(client, found.experiment_id, sweep))
-        records, untagged = _parse_runs(raw_runs)
-        if not records:
-            where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
-            fail(f"no hiqc runs in {where} at {uri}")
-        _check_one_run_each(records)
-        cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
-        records = _with_histories(client, records, cache)
-        cache.save()
-        specs, spec_problems = _load_specs(client, records, uri)
+        if embedded is not None:
+            return embedded.read(lambda read_uri: _read_runs(experiment, read_uri, sweep, cache_dir))[1]
+        return _read_runs(experiment, uri, sweep, cache_dir)
     except (MlflowException, SQLAlchemyError) as err:
-        fail(f"MLflow at {uri} failed: {_first_sentence(str(err))}")
+        fail(f"MLflow at {uri or embedded.file_uri} failed: {_first_sentence(str(err))}")
+
+
+def _read_runs(experiment: str, uri: str, sweep: str | None, cache_dir: Path | None) -> SweepRuns:
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        fail(f"no MLflow experiment named {experiment!r} at {uri}")
+    if sweep and "'" in sweep:
+        fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
+    search = searched_runs(
+        client,
+        [found.experiment_id],
+        filter_string=f"tags.`{SWEEP_TAG}` = '{sweep}'" if sweep else "",
+        order_by=["attributes.start_time ASC"],
+    )
+    records, untagged = _parse_runs(list(search))
+    if not records:
+        where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
+        fail(f"no hiqc runs in {where} at {uri}")
+    _check_one_run_each(records)
+    cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
+    records = _with_histories(client, records, cache)
+    cache.save()
+    specs, spec_problems = _load_specs(client, records, uri)
     return SweepRuns(
         experiment_name=experiment,
         experiment_id=found.experiment_id,
@@ -163,36 +179,11 @@ def sqlite_database_path(uri: str) -> Path | None:
 
 
 def _served_artifact(client, run_id: str, uri: str, name: str) -> Path | None:
-    """The file of a proxied (`mlflow-artifacts:`) artifact in the artifact directory beside an SQLite
-    store, when the store is read without its server; None otherwise."""
+    """The file of a proxied artifact when an SQLite store is read without its server, as the embedded
+    server keeps them (`orchestration.embedded_tracking.served_artifact`); None otherwise."""
     database = sqlite_database_path(uri)
-    artifact_uri = urlparse(client.get_run(run_id).info.artifact_uri) if database else None
-    if artifact_uri is None or artifact_uri.scheme != "mlflow-artifacts":
-        return None
-    path = database.parent / SERVED_ARTIFACTS_DIR / artifact_uri.path.lstrip("/") / name
-    return path if path.is_file() else None
-
-
-def _search_all_runs(client, experiment_id: str, sweep: str | None) -> Iterator:
-    from mlflow.entities import ViewType
-
-    if sweep and "'" in sweep:
-        fail(f"sweep name {sweep!r} contains a quote, which an MLflow filter cannot hold")
-    filter_string = f"tags.`{SWEEP_TAG}` = '{sweep}'" if sweep else ""
-    page_token = None
-    while True:
-        page = client.search_runs(
-            [experiment_id],
-            filter_string=filter_string,
-            run_view_type=ViewType.ACTIVE_ONLY,
-            max_results=RUNS_PAGE_SIZE,
-            order_by=["attributes.start_time ASC"],
-            page_token=page_token,
-        )
-        yield from page
-        page_token = page.token
-        if not page_token:
-            return
+    path = served_artifact(database, client.get_run(run_id).info.artifact_uri, name) if database else None
+    return path if path is not None and path.is_file() else None
 
 
 def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
@@ -296,7 +287,9 @@ def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, s
     for record in records:
         first_run_of_sweep.setdefault(record.sweep, record)
     specs, problems = {}, {}
-    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, _artifact_progress_bar_off():
+    # MLflow draws a progress bar on stderr for every download; a report command should not.
+    progress_bar_off = environment({"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
+    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, progress_bar_off:
         for sweep_name, record in sorted(first_run_of_sweep.items()):
             try:
                 local = _served_artifact(client, record.run_id, uri, SPEC_ARTIFACT) or client.download_artifacts(
@@ -308,21 +301,6 @@ def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, s
                     f"{SPEC_ARTIFACT} of run {record.run_id} could not be read: {_first_sentence(str(err))}"
                 )
     return specs, problems
-
-
-@contextmanager
-def _artifact_progress_bar_off() -> Iterator[None]:
-    """MLflow draws a progress bar on stderr for every download; a report command should not."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    previous = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if previous is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = previous
 
 
 def _first_sentence(text: str) -> str:
