@@ -36,8 +36,8 @@ def add_storage_option(parser) -> None:
 
 
 def cmd_validate(args) -> int:
-    from orchestration.status import print_trial_table
     from orchestration.sweep import load_spec
+    from orchestration.validate import print_trial_table
 
     print_trial_table(load_spec(args.spec))
     return 0

@@ -18,7 +18,7 @@ from orchestration import cluster, datasets
 from orchestration.embedded_tracking import EmbeddedTracking, MlflowServer
 from orchestration.identity import sweep_identities
 from orchestration.reuse import check_identities, follow_the_spec, stores_in_reach, take_finished
-from orchestration.status import counted, embedded_tracking_warning, print_states, run_states
+from orchestration.status import counted, print_states, run_states
 from orchestration.sweep import Sweep, Trial
 from orchestration.sweep_files import (
     LOCK_FILE,
@@ -42,6 +42,7 @@ from orchestration.tracking import (
 )
 from orchestration.tracking_writes import RetryingClient
 from orchestration.trainable import TRIAL_PARAM, TrialNames, TrialRuntime, preemptible, run_trial
+from orchestration.validate import embedded_tracking_warning
 
 # Tune keeps a trial's newest two checkpoints, and saves its experiment state (what a restored sweep
 # resumes from) every 10 s or more and whenever a trial has checkpointed this often since the last save:
