@@ -126,8 +126,7 @@ def dataset_dir(tmp_path_factory) -> Path:
     return directory
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
+def two_node_cluster(tmp_path_factory):
     """A head and a worker node on this machine, 1 CPU each, with token authentication."""
     logs = tmp_path_factory.mktemp("ray-logs")
     token = CLUSTER_TOKEN
@@ -157,6 +156,19 @@ def cluster(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """One two-node cluster for the tests that share it (tests/conftest.py keeps them on one worker)."""
+    yield from two_node_cluster(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def cluster_of_its_own(tmp_path_factory):
+    """A two-node cluster for the longest cluster test alone, so that it runs beside those sharing
+    `cluster` rather than after them."""
+    yield from two_node_cluster(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory):
     """A real MLflow tracking server that the cluster tests pass as --tracking-uri."""
     from orchestration.embedded_tracking import MlflowServer
@@ -171,10 +183,10 @@ def mlflow_server(tmp_path_factory):
 
 
 @pytest.fixture
-def token_in_env(cluster, monkeypatch):
-    """This test process talks to the cluster (state API, Jobs API) with the cluster's token."""
+def token_in_env(monkeypatch):
+    """This test process talks to the test clusters (state API, Jobs API) with their token."""
     monkeypatch.setenv("RAY_AUTH_MODE", "token")
-    monkeypatch.setenv("RAY_AUTH_TOKEN", cluster["token"])
+    monkeypatch.setenv("RAY_AUTH_TOKEN", CLUSTER_TOKEN)
 
 
 @pytest.fixture(scope="module")
@@ -541,7 +553,7 @@ def resumed_steps(output: str, run_key: str) -> list[int]:
 
 
 def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
-    tmp_path, dataset_dir, cluster, token_in_env
+    tmp_path, dataset_dir, cluster_of_its_own, token_in_env
 ):
     """Two trials of two seeds each, one at a time: a short one, then a long one. The long trial's worker
     is killed; with no retries (max_failures 0) it fails, and `hiqc sweep rerun-failed` resumes both its
@@ -549,6 +561,7 @@ def test_killed_trial_and_killed_driver_each_continue_from_their_checkpoints(
     `hiqc sweep resume` finishes the trial from a later checkpoint. The short trial is left alone
     throughout: one MLflow run per seed, its own tags, every step logged once. (Tune's own retry of a
     killed worker, on another node, is in test_cluster.py.)"""
+    cluster = cluster_of_its_own
     source = {"id": POINTMAZE, "source": "directory", "directory": str(dataset_dir)}
     spec_path = write_spec(
         tmp_path,
