@@ -1,11 +1,10 @@
 """MLflow bookkeeping of a sweep, written exactly as docs/tracking.md says (the dashboards read that).
 
 Each run (one seed of a trial) has exactly one MLflow run, found again by its run key (the `hiqc.run_key`
-tag, or the name it had before): a retried or resumed run re-attaches to it, and metric steps at or below
-the last step already logged are skipped, so a run that repeats steps after restoring an older
-checkpoint never logs a step twice. Metrics go through the trial's `MetricWriter` (in the background);
-the other writes of a run are few and wait for the server, riding out its outages the same way. The
-names it writes are those of `hiqc.schema`.
+tag, or the name it had before): a retried or resumed run re-attaches to it (`orchestration.run_logger`
+writes it while it trains). This module holds the client, the run's tags and params, how a run is found
+or created, and how a sweep's runs are settled once Tune returns. The names it writes are those of
+`hiqc.schema`.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -23,32 +21,24 @@ from hiqc.environ import environment
 from hiqc.errors import fail
 from hiqc.schema import (
     ATTEMPTS_TAG,
-    CONFIG_ARTIFACT,
-    DEVICE_TAG,
     ERRORED_PREFIX,
-    EVAL_OVERALL_METRIC,
     EXPERIMENT_KIND_TAG,
     FAILURE_TAG,
     MODEL_TRAINING_KIND,
     OLD_RUN_KEY_TAG,
-    PROGRESS_METRIC,
     REUSED_FROM_TAG,
     RUN_KEY_TAG,
     SOURCE_GIT_COMMIT_TAG,
     SOURCE_TAGS,
-    SPEC_ARTIFACT,
     SWEEP_TAG,
     axis_value_label,
-    eval_metric,
     hiqc_tags,
     run_key_of,
 )
-from orchestration.datasets import DatasetRecord
 from orchestration.identity import Identity
 from orchestration.spec import has_credentials
 from orchestration.store_reads import searched_runs
 from orchestration.sweep import RunSpec
-from orchestration.tracking_writes import MetricWriter
 
 VERSIONED_PACKAGES = ("jax", "flax", "optax", "ogbench", "mujoco", "ray", "mlflow", "hiqc")
 # MLflow accepts at most this many params in one log_batch call.
@@ -235,152 +225,6 @@ def sweep_runs(client, experiment_id: str, sweep: str) -> dict[str, Any]:
     for run in search:
         runs.setdefault(run_key_of(run.data.tags), run)
     return runs
-
-
-def last_logged_step(client, run_id: str, metric: str) -> int:
-    history = client.get_metric_history(run_id, metric)
-    return max((point.step for point in history), default=-1)
-
-
-def now_ms() -> int:
-    return int(time.time() * 1000)
-
-
-class RunLogger:
-    """The writer of one run's MLflow run, in the process training it: its metrics through the trial's
-    `writer`, its other writes through `client` directly."""
-
-    def __init__(
-        self, client, writer: MetricWriter, run_id: str, status: str, last_train_step: int, last_eval_step: int
-    ):
-        self.client = client
-        self.writer = writer
-        self.run_id = run_id
-        self.status = status  # as found on attaching
-        self.last_train_step = last_train_step
-        self.last_eval_step = last_eval_step
-
-    @classmethod
-    def attach(
-        cls,
-        client,
-        writer: MetricWriter,
-        experiment_id: str,
-        run_spec: RunSpec,
-        spec_text: str,
-        commit: str,
-        dataset: DatasetRecord | None = None,
-        identity: Identity | None = None,
-        device: str | None = None,
-    ) -> "RunLogger":
-        """Find the run's MLflow run by its key, or create it; make sure it holds the run's params, dataset and
-        artifacts (a first attempt may have died in between) and, unless it is FINISHED, count the attempt
-        and mark it RUNNING. `device` (JAX's name of the accelerator, or `cpu`) is recorded for each
-        attempt; `identity` on a run created here."""
-        run, created = the_run(client, experiment_id, run_spec, commit, identity)
-        found = cls(
-            client,
-            writer,
-            run.info.run_id,
-            run.info.status,
-            -1 if created else last_logged_step(client, run.info.run_id, PROGRESS_METRIC),
-            -1 if created else last_logged_step(client, run.info.run_id, EVAL_OVERALL_METRIC),
-        )
-        if run.info.status == "FINISHED":
-            return found
-        found.log_inputs(
-            run_spec,
-            spec_text,
-            logged_params=run.data.params,
-            dataset=dataset,
-            logged_dataset=bool(run.inputs and run.inputs.dataset_inputs),
-        )
-        if device is not None:
-            client.set_tag(run.info.run_id, DEVICE_TAG, device)
-        if created:
-            return found
-        if FAILURE_TAG in run.data.tags:
-            client.delete_tag(run.info.run_id, FAILURE_TAG)
-        client.set_tag(run.info.run_id, ATTEMPTS_TAG, str(int(run.data.tags.get(ATTEMPTS_TAG, "1")) + 1))
-        client.update_run(run.info.run_id, status="RUNNING")
-        return found
-
-    @property
-    def finished(self) -> bool:
-        return self.status == "FINISHED"
-
-    def log_inputs(
-        self,
-        run_spec: RunSpec,
-        spec_text: str,
-        logged_params: dict[str, str],
-        dataset: DatasetRecord | None,
-        logged_dataset: bool,
-    ) -> None:
-        from mlflow.entities import Param
-
-        params = {key: param_value(value) for key, value in sorted(run_spec.config.items())}
-        changed = sorted(key for key, value in logged_params.items() if params.get(key) != value)
-        if changed:
-            fail(
-                f"run {run_spec.name}: its resolved config differs from the one its MLflow run {self.run_id} "
-                f"was started with ({', '.join(changed)}); the code's defaults changed, so run it as a new sweep"
-            )
-        missing = [Param(key, value) for key, value in params.items() if key not in logged_params]
-        for start in range(0, len(missing), PARAMS_PER_BATCH):
-            self.client.log_batch(self.run_id, params=missing[start : start + PARAMS_PER_BATCH])
-        if dataset is not None and not logged_dataset:
-            self.log_dataset(dataset)
-        present = {artifact.path for artifact in self.client.list_artifacts(self.run_id)}
-        if CONFIG_ARTIFACT not in present:
-            self.client.log_text(self.run_id, json.dumps(run_spec.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
-        if SPEC_ARTIFACT not in present:
-            self.client.log_text(self.run_id, spec_text, SPEC_ARTIFACT)
-
-    def log_dataset(self, dataset: DatasetRecord) -> None:
-        """Log the run's dataset input. Runs of one dataset attaching at once may each find the dataset
-        missing and create it: the later creation fails on the store's unique constraint, and is sent
-        again once, when the dataset exists and is linked instead."""
-        from mlflow.exceptions import MlflowException
-
-        try:
-            self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
-        except MlflowException:
-            if not self.client.get_run(self.run_id).inputs.dataset_inputs:
-                self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
-
-    def log_train(self, step: int, metrics: dict[str, float]) -> None:
-        if step <= self.last_train_step:
-            return
-        self.log_metrics(step, metrics)
-        self.last_train_step = step
-
-    def log_eval(self, step: int, results: dict[str, float]) -> None:
-        if step <= self.last_eval_step:
-            return
-        self.log_metrics(step, {eval_metric(result): value for result, value in results.items()})
-        self.last_eval_step = step
-
-    def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
-        from mlflow.entities import Metric
-
-        timestamp = now_ms()
-        # A step's points travel together (one request, one transaction on the server): a killed trial
-        # leaves all of a step or none.
-        self.writer.put(self.run_id, [Metric(key, float(value), timestamp, step) for key, value in metrics.items()])
-
-    def finish(self) -> None:
-        self.writer.flush()
-        self.client.set_terminated(self.run_id, "FINISHED")
-
-    def fail(self, reason: str) -> None:
-        """End the run as FAILED with `reason`, after storing what it logged (when the writer can)."""
-        try:
-            self.writer.flush()
-        except Exception:  # the reason the run fails, which the tag records
-            pass
-        self.client.set_tag(self.run_id, FAILURE_TAG, one_line(reason))
-        self.client.set_terminated(self.run_id, "FAILED")
 
 
 def settle_runs(client, experiment_id: str, sweep: str, errors: dict[str, str]) -> None:

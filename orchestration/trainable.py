@@ -31,8 +31,9 @@ from hiqc.schema import DIVERGED_PREFIX, ERRORED_PREFIX, OVERALL_RESULT, PREEMPT
 from orchestration import datasets
 from orchestration.datasets import DatasetRecord
 from orchestration.identity import Identity
+from orchestration.run_logger import RunLogger
 from orchestration.sweep import RunSpec, Trial
-from orchestration.tracking import RunLogger, client_for
+from orchestration.tracking import client_for
 from orchestration.tracking_writes import CLIENT_REQUESTS, MetricWriter, RetryingClient
 
 # Each process's CUDA context lives outside XLA's memory pool, so trials sharing a GPU leave room for it.

@@ -20,8 +20,9 @@ from hiqc.schema import (
     val_metric,
 )
 from orchestration.datasets import dataset_record
+from orchestration.run_logger import RunLogger
 from orchestration.sweep import parse_spec
-from orchestration.tracking import RunLogger, client_for, experiment_id_for
+from orchestration.tracking import client_for, experiment_id_for
 from orchestration.tracking_writes import MetricWriter
 
 POINTMAZE = "pointmaze-medium-navigate-v0"

@@ -14,9 +14,10 @@ import yaml
 
 from hiqc.cli import main
 from orchestration.embedded_tracking import MLFLOW_DIR
+from orchestration.run_logger import RunLogger
 from orchestration.sweep import parse_spec
 from orchestration.sweep_files import RECORD_FILE, SPEC_FILE, write_json
-from orchestration.tracking import RunLogger, client_for, experiment_id_for
+from orchestration.tracking import client_for, experiment_id_for
 from orchestration.tracking_writes import MetricWriter
 
 POINTMAZE = "pointmaze-medium-navigate-v0"

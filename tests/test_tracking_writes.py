@@ -16,8 +16,9 @@ from hiqc.schema import ATTEMPTS_TAG, PROGRESS_METRIC, RUN_KEY_TAG, train_metric
 from orchestration.cluster import free_port
 from orchestration.datasets import dataset_record
 from orchestration.embedded_tracking import MlflowServer
+from orchestration.run_logger import RunLogger
 from orchestration.sweep import parse_spec
-from orchestration.tracking import RunLogger, client_for, experiment_id_for, run_tags
+from orchestration.tracking import client_for, experiment_id_for, run_tags
 from orchestration.tracking_writes import (
     CLIENT_REQUESTS,
     MetricWriter,
