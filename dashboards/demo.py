@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dashboards.fetch import sqlite_database_path
 from dashboards.names import ENV_DISPLAY_NAMES, METHOD_DISPLAY_NAMES
 from dashboards.paper import load_paper_table
 from hiqc.schema import (
@@ -37,6 +36,7 @@ from hiqc.schema import (
     train_metric,
     variant_label,
 )
+from orchestration.store_reads import sqlite_database_path
 
 EPISODES_PER_TASK = 50
 GAUSSIAN_POLICY_FACTOR = 0.6  # the paper: the flow policy beats a Gaussian one on every task

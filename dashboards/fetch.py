@@ -16,10 +16,8 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from urllib.parse import urlparse
 
 from dashboards.history_cache import History, HistoryCache, default_cache_dir
-from hiqc.environ import environment
 from hiqc.errors import fail
 from hiqc.schema import (
     ANY_CODE_IDENTITY_TAG,
@@ -37,8 +35,8 @@ from hiqc.schema import (
     VERSIONS_TAG,
     axes_of_tags,
 )
-from orchestration.embedded_tracking import EmbeddedTracking, served_artifact
-from orchestration.store_reads import give_planner_statistics, last_points, searched_runs
+from orchestration.embedded_tracking import EmbeddedTracking, run_artifact
+from orchestration.store_reads import give_planner_statistics, last_points, searched_runs, sqlite_database_path
 
 # Histories are one request each; a few in flight hide a remote server's latency.
 HISTORY_FETCH_THREADS = 8
@@ -170,22 +168,6 @@ def _check_reachable(uri: str) -> None:
     check_tracking_server(uri, "tracking URI")
 
 
-def sqlite_database_path(uri: str) -> Path | None:
-    """The file of a `sqlite:///relative.db` or `sqlite:////absolute.db` URI; None for other stores."""
-    parsed = urlparse(uri)
-    if parsed.scheme != "sqlite" or parsed.path in ("", "/", "/:memory:"):
-        return None
-    return Path(parsed.path[1:])
-
-
-def _served_artifact(client, run_id: str, uri: str, name: str) -> Path | None:
-    """The file of a proxied artifact when an SQLite store is read without its server, as the embedded
-    server keeps them (`orchestration.embedded_tracking.served_artifact`); None otherwise."""
-    database = sqlite_database_path(uri)
-    path = served_artifact(database, client.get_run(run_id).info.artifact_uri, name) if database else None
-    return path if path is not None and path.is_file() else None
-
-
 def _parse_runs(raw_runs: list) -> tuple[list[RunRecord], list[str]]:
     records, untagged = [], []
     for run in raw_runs:
@@ -287,19 +269,19 @@ def _load_specs(client, records: list[RunRecord], uri: str) -> tuple[dict[str, s
     for record in records:
         first_run_of_sweep.setdefault(record.sweep, record)
     specs, problems = {}, {}
-    # MLflow draws a progress bar on stderr for every download; a report command should not.
-    progress_bar_off = environment({"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
-    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp, progress_bar_off:
+    with tempfile.TemporaryDirectory(prefix="hiqc-spec-") as tmp:
         for sweep_name, record in sorted(first_run_of_sweep.items()):
             try:
-                local = _served_artifact(client, record.run_id, uri, SPEC_ARTIFACT) or client.download_artifacts(
-                    record.run_id, SPEC_ARTIFACT, tmp
-                )
-                specs[sweep_name] = Path(local).read_text(encoding="utf-8")
+                local = run_artifact(client, uri, record.run_id, SPEC_ARTIFACT, Path(tmp))
+                text = None if local is None else local.read_text(encoding="utf-8")
             except (MlflowException, OSError) as err:
-                problems[sweep_name] = (
-                    f"{SPEC_ARTIFACT} of run {record.run_id} could not be read: {_first_sentence(str(err))}"
-                )
+                text, why = None, _first_sentence(str(err))
+            else:
+                why = "the run has none"
+            if text is None:
+                problems[sweep_name] = f"{SPEC_ARTIFACT} of run {record.run_id} could not be read: {why}"
+            else:
+                specs[sweep_name] = text
     return specs, problems
 
 

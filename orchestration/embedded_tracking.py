@@ -24,7 +24,7 @@ from hiqc.environ import environment
 from hiqc.errors import fail
 from orchestration import lifeline
 from orchestration.cluster import LOOPBACK, free_port
-from orchestration.store_reads import give_planner_statistics
+from orchestration.store_reads import give_planner_statistics, sqlite_database_path
 
 # The embedded tracking's folder in the sweep directory, and its files there.
 MLFLOW_DIR = "mlflow"
@@ -134,6 +134,21 @@ def served_artifact(database: Path, artifact_uri: str, name: str) -> Path | None
     if parts.scheme != "mlflow-artifacts":
         return None
     return database.parent / ARTIFACTS_DIR / parts.path.lstrip("/") / name
+
+
+def run_artifact(client, uri: str, run_id: str, name: str, into: Path) -> Path | None:
+    """A run's top-level artifact `name` (a file or a directory) on this machine, None when the run has
+    none. An SQLite store read without its server holds proxied artifacts beside its file
+    (`served_artifact`); from any other store the artifact is downloaded into `into`."""
+    database = sqlite_database_path(uri)
+    served = served_artifact(database, client.get_run(run_id).info.artifact_uri, name) if database else None
+    if served is not None:
+        return served if served.exists() else None
+    if name not in {artifact.path for artifact in client.list_artifacts(run_id)}:
+        return None
+    # MLflow draws a progress bar on stderr for every download; a command reading runs should not.
+    with environment({"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}):
+        return Path(client.download_artifacts(run_id, name, str(into)))
 
 
 class EmbeddedTracking:

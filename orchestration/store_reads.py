@@ -16,6 +16,7 @@ import contextlib
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import urlparse
 
 RUNS_PAGE_SIZE = 1000
 # Rows of each index sampled for the statistics.
@@ -57,3 +58,11 @@ def last_points(run) -> dict[str, tuple[int, float, int]]:
 
     points = (Metric.from_proto(proto) for proto in run.data.to_proto().metrics)
     return {point.key: (int(point.step), float(point.value), int(point.timestamp)) for point in points}
+
+
+def sqlite_database_path(uri: str) -> Path | None:
+    """The file of a `sqlite:///relative.db` or `sqlite:////absolute.db` URI; None for other stores."""
+    parsed = urlparse(uri)
+    if parsed.scheme != "sqlite" or parsed.path in ("", "/", "/:memory:"):
+        return None
+    return Path(parsed.path[1:])
