@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from dashboards.history_cache import History, HistoryCache, default_cache_dir
+from dashboards.pictures import load_pictures
 from hiqc.errors import fail
 from hiqc.schema import (
     ANY_CODE_IDENTITY_TAG,
@@ -83,6 +84,8 @@ class SweepRuns:
     untagged_run_ids: tuple[str, ...]  # runs without the hiqc.method/env/seed tags: counted, not used
     specs: dict[str, str]  # sweep name -> its spec.yaml, as logged by one of its runs
     spec_problems: dict[str, str] = field(default_factory=dict)  # sweep name -> why its spec could not be read
+    # run id -> task -> PNG: the pictures of the final evaluation of seed 0 of each maze cell (dashboards.pictures)
+    pictures: dict[str, dict[int, bytes]] = field(default_factory=dict)
 
 
 def load_runs(
@@ -134,10 +137,12 @@ def _read_runs(experiment: str, uri: str, sweep: str | None, cache_dir: Path | N
         where = f"experiment {experiment!r}" + (f" for sweep {sweep!r}" if sweep else "")
         fail(f"no hiqc runs in {where} at {uri}")
     _check_one_run_each(records)
-    cache = HistoryCache(cache_dir or default_cache_dir(uri, experiment))
+    cache_dir = cache_dir or default_cache_dir(uri, experiment)
+    cache = HistoryCache(cache_dir)
     records = _with_histories(client, records, cache)
     cache.save()
     specs, spec_problems = _load_specs(client, records, uri)
+    pictures = load_pictures(client, uri, records, cache_dir)
     return SweepRuns(
         experiment_name=experiment,
         experiment_id=found.experiment_id,
@@ -147,6 +152,7 @@ def _read_runs(experiment: str, uri: str, sweep: str | None, cache_dir: Path | N
         untagged_run_ids=tuple(untagged),
         specs=specs,
         spec_problems=spec_problems,
+        pictures=pictures,
     )
 
 

@@ -16,6 +16,7 @@ from dashboards.goals import GoalTable, goals_html
 from dashboards.names import env_name
 from dashboards.paper import PaperComparison
 from dashboards.paper import to_html as paper_html
+from dashboards.pictures import pictures_html
 from dashboards.plots import GAUSSIAN_POLICY, PNG_DPI
 from dashboards.suite_metrics import SuiteSummary
 from dashboards.tables import format_estimate, seed_count_text, status_text, to_html
@@ -86,6 +87,9 @@ def report_page(
         "</section>",
         '<section id="aggregate-metrics"><h2>Aggregate metrics across tasks</h2>',
         _summary_html(summary),
+        "</section>",
+        '<section id="episodes"><h2>What the agents did</h2>',
+        pictures_html(sweep, main),
         "</section>",
         '<section id="figures"><h2>Figures</h2>',
         _figures_html(figures, plots_dir, table),

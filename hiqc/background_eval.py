@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 
 if TYPE_CHECKING:
-    from hiqc.evaluate import Evaluator
+    from hiqc.evaluate import Evaluation, Evaluator
     from hiqc.runs import SeedRun
 
 
@@ -24,13 +25,15 @@ class Evaluations:
         self.executor = concurrent.futures.ThreadPoolExecutor(1, "hiqc-eval") if background else None
         self.pending: list[tuple[SeedRun, int, concurrent.futures.Future]] = []
 
-    def submit(self, run: SeedRun, step: int, params) -> None:
+    def submit(self, run: SeedRun, step: int, params, paths_per_task: int = 0) -> None:
+        """Evaluate `params` for `run` at `step`, recording the paths of `paths_per_task` episodes per task."""
+        evaluate = functools.partial(self.evaluator.evaluation, step=step, seed=run.seed, paths_per_task=paths_per_task)
         if self.executor is None:
-            self.record(run, step, self.evaluator.evaluate(params, step, seed=run.seed))
+            self.record(run, step, evaluate(params))
             return
         # A copy: the next update donates (overwrites) the state's buffers.
         params = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, params))
-        self.pending.append((run, step, self.executor.submit(self.evaluator.evaluate, params, step, seed=run.seed)))
+        self.pending.append((run, step, self.executor.submit(evaluate, params)))
 
     def recorded_through(self, step: int) -> bool:
         """Whether every evaluation asked for at `step` or before is recorded."""
@@ -42,11 +45,15 @@ class Evaluations:
             run, step, future = self.pending.pop(0)
             self.record(run, step, future.result())
 
-    def record(self, run: SeedRun, step: int, results: dict) -> None:
-        run.record_eval(step, results)
+    def record(self, run: SeedRun, step: int, evaluation: Evaluation) -> None:
+        # The pictures first: a caller may end the run once its last evaluation is recorded.
+        if evaluation.paths is not None:
+            run.record_paths(step, evaluation.paths)
+        run.record_eval(step, evaluation.results)
         if self.progress:
             print(
-                f"[eval] seed {run.seed} step {step}: " + ", ".join(f"{k} {v:.2f}" for k, v in results.items()),
+                f"[eval] seed {run.seed} step {step}: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in evaluation.results.items()),
                 flush=True,
             )
 

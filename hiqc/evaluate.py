@@ -16,6 +16,7 @@ readable reference) gives the same scores as the batched pool.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import os
 import time
@@ -27,9 +28,10 @@ import numpy as np
 from hiqc.agents.base import Agent
 from hiqc.data import domain_of, env_name_of
 from hiqc.env_pool import LocalEnvs, WorkerEnvs, make_env
+from hiqc.episode_paths import EpisodePaths, maze_layout
 from hiqc.schema import OVERALL_RESULT, TASK_IDS, task_result
 
-__all__ = ["Evaluator", "TASK_IDS", "evaluate_one_at_a_time", "make_env"]
+__all__ = ["Evaluation", "Evaluator", "TASK_IDS", "evaluate_one_at_a_time", "make_env"]
 
 # A maze env is cheap to build, so the pool holds every episode. A manipulation env costs far more memory
 # and time to build, and its physics outweighs a batched policy call many times over, so a few envs per
@@ -64,6 +66,15 @@ def per_episode(agent_fn, params, observations, goals, keys):
 def episode_keys(base_key, episodes, calls):
     """The key of policy call `calls[i]` of episode `episodes[i]`."""
     return jax.vmap(lambda e, c: jax.random.fold_in(jax.random.fold_in(base_key, e), c))(episodes, calls)
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """What one evaluation gives: the success rates, and the recorded episodes' paths (None when none
+    were asked for, or the env is no maze)."""
+
+    results: dict[str, float]
+    paths: EpisodePaths | None = None
 
 
 class Evaluator:
@@ -159,9 +170,18 @@ class Evaluator:
 
         `seed` (default: the evaluator's) seeds the env resets and the policy noise.
         """
+        return self.evaluation(params, step, seed).results
+
+    def evaluation(self, params, step: int = 0, seed: int | None = None, paths_per_task: int = 0) -> Evaluation:
+        """The evaluation of `evaluate`, with the x-y paths of the first `paths_per_task` episodes of
+        each task in a maze (`hiqc.episode_paths`). Recording them changes no result."""
         seed = self.seed if seed is None else seed
         pool = self.environments()
-        episodes = Episodes(self.episode_tasks(), seed, step, len(pool), self.agent.obs_dim, params)
+        tasks = self.episode_tasks()
+        layout = maze_layout(self.dataset_id) if paths_per_task > 0 else None
+        # The episodes of a task are consecutive (`episode_tasks`).
+        traced = np.arange(len(tasks)) % self.episodes_per_task < (0 if layout is None else paths_per_task)
+        episodes = Episodes(tasks, seed, step, len(pool), self.agent.obs_dim, params, traced)
         # The envs form `lanes` groups stepped in turn: while one group's envs step in the worker
         # processes, this process computes the next group's actions.
         lanes = [np.arange(lane, len(pool), self.lanes) for lane in range(min(self.lanes, len(pool)))]
@@ -174,12 +194,14 @@ class Evaluator:
             episodes.observations[envs], episodes.success[episodes.running[envs]], done, steps = pool.collect(submitted)
             self.seconds["physics"] += time.perf_counter() - started
             episodes.lengths[episodes.running[envs]] += steps
+            episodes.trace(envs)
             episodes.running[envs[done]] = -1
             self.start(episodes, envs[done])
             self.submit_step(episodes, lane)
         self.env_steps += int(episodes.lengths.sum())
         self.episode_lengths, self.episode_successes = episodes.lengths, episodes.success
-        return success_rates(self.tasks, episodes.tasks, episodes.success)
+        results = success_rates(self.tasks, episodes.tasks, episodes.success)
+        return Evaluation(results, None if layout is None else episodes.paths(layout))
 
     def start(self, episodes: Episodes, envs: np.ndarray) -> None:
         """Start the next pending episodes in `envs`; envs left over at the end stay idle."""
@@ -191,6 +213,7 @@ class Evaluator:
                 envs, episodes.reset_seeds[ids], episodes.tasks[ids]
             )
             self.seconds["physics"] += time.perf_counter() - started
+            episodes.trace(envs)
 
     def next_actions(self, episodes: Episodes, envs: np.ndarray) -> np.ndarray:
         """Actions for the live episodes in `envs` (one policy call, plus one for due held goals)."""
@@ -233,7 +256,9 @@ class Episodes:
     """The running state of one evaluation: which episode each env runs, with its observation, goal and
     held goal, and per episode the policy calls made, the success flag and the steps taken."""
 
-    def __init__(self, tasks: np.ndarray, seed: int, step: int, env_count: int, obs_dim: int, params):
+    def __init__(
+        self, tasks: np.ndarray, seed: int, step: int, env_count: int, obs_dim: int, params, traced: np.ndarray
+    ):
         n = len(tasks)
         self.tasks = tasks
         self.reset_seeds = episode_reset_seeds(seed, n)
@@ -249,6 +274,30 @@ class Episodes:
         self.lengths = np.zeros(n, np.int32)
         self.next_episode = 0
         self.stepping = collections.deque()  # (lane, envs, submitted step) in the order they were sent
+        self.traced = traced  # per episode: whether its path is recorded
+        self.points: dict[int, list[np.ndarray]] = {}  # of each traced episode that started
+        self.goal_points: dict[int, np.ndarray] = {}
+
+    def trace(self, envs: np.ndarray) -> None:
+        """Add the position (the observation's x, y) of each traced episode running in `envs`; at its
+        reset, also its goal's."""
+        running = self.running[envs]
+        for env in envs[(running >= 0) & self.traced[running]]:
+            episode = int(self.running[env])
+            if episode not in self.points:
+                self.points[episode] = []
+                self.goal_points[episode] = self.goals[env, :2].copy()
+            self.points[episode].append(self.observations[env, :2].copy())
+
+    def paths(self, layout) -> EpisodePaths:
+        traced = np.flatnonzero(self.traced)
+        return EpisodePaths(
+            layout,
+            self.tasks[traced],
+            tuple(np.stack(self.points[e]) for e in traced),
+            np.stack([self.goal_points[e] for e in traced]) if len(traced) else np.zeros((0, 2), np.float32),
+            self.success[traced] > 0,
+        )
 
     def assign(self, envs: np.ndarray) -> np.ndarray:
         """Give the next pending episodes to `envs`; the envs that got one."""

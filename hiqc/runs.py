@@ -12,11 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiqc import checkpoint
+from hiqc.episode_paths import PATHS_DIR
 from hiqc.errors import fail
 from hiqc.metrics_log import MetricsLog
 
 if TYPE_CHECKING:
     from hiqc.background_eval import Evaluations
+    from hiqc.episode_paths import EpisodePaths
     from hiqc.train import TrainState
 
 
@@ -27,6 +29,8 @@ class Callbacks:
     on_metrics: Callable[[int, dict], None] = lambda step, metrics: None
     on_eval: Callable[[int, dict], None] = lambda step, results: None
     on_checkpoint: Callable[[int, Path], None] = lambda step, path: None
+    # The directory of the pictures of the final evaluation's episodes (`hiqc.episode_paths`), mazes only.
+    on_paths: Callable[[int, Path], None] = lambda step, directory: None
     should_stop: Callable[[], bool] = lambda: False
 
 
@@ -66,6 +70,11 @@ class SeedRun:
     def record_metrics(self, step: int, metrics: dict) -> None:
         self.log.write(step, "train", metrics)
         self.callbacks.on_metrics(step, metrics)
+
+    def record_paths(self, step: int, paths: EpisodePaths) -> None:
+        directory = self.out_dir / PATHS_DIR
+        paths.save(directory)
+        self.callbacks.on_paths(step, directory)
 
     def record_eval(self, step: int, results: dict) -> None:
         self.last_eval = results

@@ -118,6 +118,9 @@ EVAL_OVERALL_METRIC = eval_metric(OVERALL_RESULT)
 # --- Artifacts of a run ---
 CONFIG_ARTIFACT = "config.json"
 SPEC_ARTIFACT = "spec.yaml"
+# A maze run's final evaluation: one picture per task of its first episodes' paths (`task<N>.png`) and
+# their numbers (`paths.npz`), as `hiqc.episode_paths` writes them.
+PATHS_ARTIFACT = "episode_paths"
 
 
 # --- Tag values and run names ---

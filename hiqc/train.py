@@ -30,6 +30,7 @@ from hiqc.compilation_cache import enable_compilation_cache
 from hiqc.data import load_arrays
 from hiqc.data.dataset import Dataset, to_device
 from hiqc.data.sampler import sample_batch
+from hiqc.episode_paths import EPISODES_PER_TASK
 from hiqc.errors import fail
 from hiqc.runs import Callbacks, SeedRun, TrialCheckpoint, seed_state, stack_states
 from hiqc.schema import STEPS_PER_SECOND_METRIC, train_metric, val_metric
@@ -240,9 +241,11 @@ class Training:
             )
 
     def evaluate(self, runs: list[SeedRun], step: int, state: TrainState) -> None:
+        """Each live seed's evaluation at `step`; the final one also draws its episodes' paths."""
+        paths_per_task = EPISODES_PER_TASK if step == self.config["steps"] else 0
         for index, run in enumerate(runs):
             if run.diverged is None:
-                self.evaluations.submit(run, step, self.of_seed(state, index).params)
+                self.evaluations.submit(run, step, self.of_seed(state, index).params, paths_per_task)
 
 
 def train(

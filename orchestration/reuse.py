@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 from hiqc.environ import environment
@@ -18,6 +20,7 @@ from hiqc.schema import (
     DEVICE_TAG,
     GIT_COMMIT_TAG,
     LEFT_SWEEP_TAG,
+    PATHS_ARTIFACT,
     REUSED_FROM_TAG,
     RUN_IDENTITY_TAG,
     SOURCE_GIT_COMMIT_TAG,
@@ -26,7 +29,7 @@ from hiqc.schema import (
     VERSIONS_TAG,
     run_key_of,
 )
-from orchestration.embedded_tracking import QUICK_REQUESTS
+from orchestration.embedded_tracking import QUICK_REQUESTS, run_artifact
 from orchestration.identity import Identity
 from orchestration.store_reads import searched_runs
 from orchestration.sweep import RunSpec, Sweep
@@ -131,10 +134,10 @@ PROVENANCE_TAGS = (
 
 
 def copy_run(source: Source, client, experiment_id: str, run: RunSpec, spec_text: str, commit: str) -> str:
-    """Copy `source` into the sweep's experiment as `run`'s MLflow run: its params, every metric's history
-    and its dataset input, with the tag naming it; returns the copy's run id. The source is only read. The
-    copy is marked FINISHED last, so one cut short never reads as finished (its trial deletes it and
-    trains the run instead: orchestration.tracking.the_run)."""
+    """Copy `source` into the sweep's experiment as `run`'s MLflow run: its params, every metric's history,
+    its dataset input and its episodes' pictures, with the tag naming it; returns the copy's run id. The
+    source is only read. The copy is marked FINISHED last, so one cut short never reads as finished (its
+    trial deletes it and trains the run instead: orchestration.tracking.the_run)."""
     from mlflow.entities import DatasetInput, Metric, Param
 
     reader = client_for(source.uri)
@@ -167,6 +170,10 @@ def copy_run(source: Source, client, experiment_id: str, run: RunSpec, spec_text
         client.log_inputs(run_id, datasets=[DatasetInput(item.dataset, item.tags) for item in inputs])
     client.log_text(run_id, json.dumps(run.config, indent=2, sort_keys=True), CONFIG_ARTIFACT)
     client.log_text(run_id, spec_text, SPEC_ARTIFACT)
+    with tempfile.TemporaryDirectory(prefix="hiqc-reuse-") as tmp:
+        pictures = run_artifact(reader, source.uri, original.info.run_id, PATHS_ARTIFACT, Path(tmp))
+        if pictures is not None:
+            client.log_artifacts(run_id, str(pictures), PATHS_ARTIFACT)
     client.set_terminated(run_id, "FINISHED", end_time=original.info.end_time)
     return run_id
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 from hiqc.errors import fail
 from hiqc.schema import (
@@ -18,6 +19,7 @@ from hiqc.schema import (
     DEVICE_TAG,
     EVAL_OVERALL_METRIC,
     FAILURE_TAG,
+    PATHS_ARTIFACT,
     PROGRESS_METRIC,
     SPEC_ARTIFACT,
     eval_metric,
@@ -140,6 +142,11 @@ class RunLogger:
         except MlflowException:
             if not self.client.get_run(self.run_id).inputs.dataset_inputs:
                 self.client.log_inputs(self.run_id, datasets=[dataset.as_input()])
+
+    def log_paths(self, directory: Path) -> None:
+        """The final evaluation's pictures and numbers (`hiqc.episode_paths`) as the run's artifacts; a
+        repeated evaluation of the same step writes the same files over them."""
+        self.client.log_artifacts(self.run_id, str(directory), PATHS_ARTIFACT)
 
     def log_train(self, step: int, metrics: dict[str, float]) -> None:
         if step <= self.last_train_step:

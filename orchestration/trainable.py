@@ -251,7 +251,10 @@ def run_callbacks(run: TrackedRun, runs: list[TrackedRun], reports: CheckpointRe
         if all(other.saved_at == step for other in at_step):
             reports.saved(tune_metrics(step, at_step))
 
-    return Callbacks(on_metrics, on_eval, on_checkpoint, should_stop=PREEMPTION.is_set)
+    def on_paths(step: int, directory: Path) -> None:
+        run.logger.log_paths(directory)
+
+    return Callbacks(on_metrics, on_eval, on_checkpoint, on_paths, should_stop=PREEMPTION.is_set)
 
 
 def tune_metrics(step: int, runs: list[TrackedRun]) -> dict[str, float]:

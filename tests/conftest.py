@@ -122,6 +122,7 @@ SHARED_FIXTURES = {
     "isolated_cluster": "isolated-cluster",
     "services": "isolated-cluster",
     "services_starting": "isolated-cluster",
+    "walked_to_goal": "episode-paths",
 }
 
 

@@ -151,6 +151,15 @@ def test_a_sweep_grows_and_a_second_sweep_trains_only_its_own_runs(tmp_path):
         assert [item.dataset.digest for item in copy.inputs.dataset_inputs] == [
             item.dataset.digest for item in source.inputs.dataset_inputs
         ]
+        # The source's pictures of its final evaluation, byte for byte.
+        copied, drawn = (
+            sweep.directory / "mlflow" / "artifacts" / run.info.experiment_id / run.info.run_id / "artifacts"
+            for sweep, run in ((second, copy), (grown, source))
+        )
+        assert {p.name: p.read_bytes() for p in (copied / "episode_paths").iterdir()} == {
+            p.name: p.read_bytes() for p in (drawn / "episode_paths").iterdir()
+        }
+        assert len(list((copied / "episode_paths").iterdir())) == 6
 
     storage = str(second.directory.parent)
     status = hiqc("sweep", "status", "second", "--storage", storage, env=base_env())

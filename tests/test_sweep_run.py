@@ -24,6 +24,7 @@ import pytest
 import yaml
 
 from bench.local_cluster import BIN, RayNode, base_env, free_port, trial_worker_pid, wait_until
+from dashboards.names import env_name
 from hiqc.schema import (
     EVAL_OVERALL_METRIC,
     FAILURE_TAG,
@@ -256,6 +257,11 @@ def test_smoke_sweep_end_to_end_on_local_ray(smoke):
         artifacts = sweep.directory / "mlflow" / "artifacts" / run.info.experiment_id / run.info.run_id / "artifacts"
         assert json.loads((artifacts / "config.json").read_text()) == run_spec.config
         assert (artifacts / "spec.yaml").read_text() == spec_path.read_text()
+        # The final evaluation's pictures, one per task, and the numbers they are drawn from.
+        assert sorted(p.name for p in (artifacts / "episode_paths").iterdir()) == [
+            "paths.npz",
+            *(f"task{task}.png" for task in range(1, 6)),
+        ]
         assert 0.0 <= run.data.metrics["eval/overall_success"] <= 1.0
         assert tags["mlflow.source.name"] == "orchestration/trainable.py" and tags["mlflow.source.type"] == "JOB"
         assert tags["mlflow.source.git.commit"] == tags["hiqc.git_commit"].removesuffix("-dirty")
@@ -317,6 +323,10 @@ def test_report_finds_the_sweep_by_name_and_sets_it_beside_the_paper(smoke, tmp_
     assert report.returncode == 0, report.stdout + report.stderr
     page = (out / "report.html").read_text()
     assert html.escape(spec_path.read_text()) in page and "could not be read" not in page
+    for label in ("GCBC", "HiQC"):  # seed 0's pictures of each method, task by task
+        for task in range(1, 6):
+            assert f'alt="{label}, {env_name(POINTMAZE)}, task {task}"' in page, label
+    assert "No pictures for" not in page
     assert f"The paper has no results on {POINTMAZE}: not compared." in (out / "table.md").read_text()
     compare = hiqc(
         "compare", "smoke", "--storage", str(sweep.directory.parent), "--methods", "hiqc,gcbc", env=base_env()
