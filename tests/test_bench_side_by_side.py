@@ -1,5 +1,5 @@
 """bench/side_by_side.py: the maze measures checked by hand, the two parameter layouts, and (where OGBench's
-impls/ directory is given by $OGBENCH_IMPLS) one reference update beside hiqc's on the same batch."""
+impls/ directory is given by $OGBENCH_IMPLS) the reference's updates beside hiqc's on the same batches."""
 
 import os
 import sys
@@ -24,6 +24,11 @@ try:
     REFERENCE_READY = bool(IMPLS)
 except ImportError:
     REFERENCE_READY = False
+
+
+# Far enough for Adam's moments to weigh the gradients' sizes; close enough that float rounding (the two
+# sides fuse their operations differently) has not grown past the tolerances.
+UPDATES_COMPARED = 100
 
 
 def harness(arrays) -> side_by_side.Harness:
@@ -64,7 +69,9 @@ def test_the_stand_in_normal_is_hiqcs_unit_gaussian():
 @pytest.mark.skipif(
     not REFERENCE_READY, reason="OGBench's impls/ directory not given (OGBENCH_IMPLS) or ml_collections not installed"
 )
-def test_one_reference_update_equals_hiqcs_on_the_same_batch(pointmaze_arrays):
+def test_reference_updates_equal_hiqcs_step_by_step_on_the_same_batches(pointmaze_arrays):
+    """From the same parameters, on the same batches, the two updates stay together for many steps. One
+    step would not show a difference of scale: Adam's first step is about lr * sign(gradient)."""
     from hiqc.train import TrainState, gradient_step, make_optimizer
 
     side_by_side.import_reference(Path(IMPLS))
@@ -74,11 +81,18 @@ def test_one_reference_update_equals_hiqcs_on_the_same_batch(pointmaze_arrays):
     state = TrainState(
         params, target, make_optimizer(h.config).init(params), jax.random.PRNGKey(0), jnp.zeros((), jnp.int32)
     )
-    batch = h.batches("reference", seed=0)(1)
-    reference, info = reference.update(batch)
-    state, metrics = gradient_step(h.agent, state, batch, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
-    np.testing.assert_allclose(metrics["critic_loss"], info["critic/critic_loss"], rtol=1e-5)
+    update = jax.jit(
+        lambda state, batch: gradient_step(h.agent, state, batch, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    )
+    batch_of = h.batches("reference", seed=0)
+    losses = {"value_loss": "value/value_loss", "critic_loss": "critic/critic_loss", "actor_loss": "actor/actor_loss"}
+    for step in range(1, UPDATES_COMPARED + 1):
+        batch = batch_of(step)
+        reference, info = reference.update(batch)
+        state, metrics = update(state, batch)
+        for ours, theirs in losses.items():
+            np.testing.assert_allclose(metrics[ours], info[theirs], rtol=1e-4, err_msg=f"{ours} at step {step}")
     after, after_target = side_by_side.reference_to_hiqc(reference.network.params)
     ours = jax.tree_util.tree_leaves((state.params, state.target_params))
     for a, b in zip(jax.tree_util.tree_leaves((after, after_target)), ours):
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        np.testing.assert_allclose(a, b, atol=1e-5)
