@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from dashboards.names import env_name
-from hiqc.episode_paths import MAZE_DOMAINS
+from hiqc.episode_paths import is_maze
 from hiqc.schema import PATHS_ARTIFACT
 from orchestration.embedded_tracking import run_artifact
 
@@ -34,10 +34,6 @@ DISPLAY_HEIGHT_PX = 150
 Pictures = dict[int, bytes]  # task -> PNG
 
 
-def is_maze(env: str) -> bool:
-    return env.split("-", 1)[0] in MAZE_DOMAINS
-
-
 def picture_runs(records) -> list:
     """The runs whose pictures the report shows: FINISHED maze runs of seed 0."""
     return [r for r in records if r.status == "FINISHED" and r.seed == PICTURE_SEED and is_maze(r.env)]
@@ -47,7 +43,7 @@ def load_pictures(client, uri: str, records, cache_dir: Path | None) -> dict[str
     """The pictures of each run of `picture_runs(records)` that has them, by run id."""
     cache = None if cache_dir is None else Path(cache_dir) / PICTURES_DIR
 
-    def pictures_of(record) -> Pictures | None:
+    def pictures_of(record) -> Pictures:
         cached = _cached(cache, record.run_id)
         if cached is not None:
             return cached

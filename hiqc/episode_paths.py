@@ -76,12 +76,16 @@ def layout_of(env) -> MazeLayout | None:
     )
 
 
+def is_maze(dataset_id: str) -> bool:
+    return domain_of(dataset_id) in MAZE_DOMAINS
+
+
 @functools.lru_cache(maxsize=None)
 def maze_layout(dataset_id: str) -> MazeLayout | None:
     """The layout of a dataset's maze (one env built per process, on first use); None for any other env."""
     from hiqc.env_pool import make_env
 
-    if domain_of(dataset_id) not in MAZE_DOMAINS:
+    if not is_maze(dataset_id):
         return None
     env = make_env(dataset_id)
     try:
